@@ -1,0 +1,74 @@
+"""Architecture numbers of BiDAStereo, with the released checkpoints' values as defaults.
+
+The network code reads every width, window and iteration count from these frozen
+dataclasses, so a narrower variant is a different config, not an edit of the network.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Residual feature encoder (spec sections 1 and 2)."""
+
+    widths: tuple[int, int, int] = (64, 96, 128)  # stem/layer1, layer2, layer3 channels
+    output_dim: int = 256
+
+
+@dataclass(frozen=True)
+class RAFTConfig:
+    """The RAFT optical-flow network, "large" variant (spec section 1)."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    hidden_dim: int = 128  # GRU state channels (first part of the context encoder's output)
+    context_dim: int = 128  # GRU input context channels (second part)
+    corr_levels: int = 4
+    corr_radius: int = 4
+    motion_corr_dims: tuple[int, int] = (256, 192)  # convc1, convc2
+    motion_flow_dims: tuple[int, int] = (128, 64)  # convf1, convf2
+    head_dim: int = 256  # hidden width of the flow and mask heads
+    upsample_rate: int = 8  # RAFT works at 1/8 resolution
+    iters: int = 10
+
+    @property
+    def motion_dim(self) -> int:
+        """Channels of the motion features, the 2 flow channels included."""
+        return self.hidden_dim
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    """The stereo part: feature encoder, TFCL and the motion-propagation update module."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    hidden_dim: int = 128  # GRU state channels (first part of the left features)
+    context_dim: int = 128  # context channels (second part of the left features)
+    motion_state_dim: int = 48  # the motion hidden state M carried across iterations
+    motion_dim: int = 128  # motion features passed to the GRU, the 2 flow channels included
+    correlation_windows: tuple[tuple[int, int], tuple[int, int]] = ((1, 9), (3, 3))
+    corr_group_dim: int = 96  # convc1, applied to each of the three correlation groups
+    motion_corr_dim: int = 192  # convc2
+    motion_flow_dims: tuple[int, int] = (128, 64)  # convf1, convf2
+    gru_wide_kernel: int = 15  # first layer of the horizontal gates
+    gru_kernel: int = 5  # every other GRU kernel, spatial and temporal
+    head_dim: int = 256  # hidden width of the disparity and mask heads
+    upsample_rate: int = 4  # convex upsampling rate of every scale
+
+    @property
+    def corr_dim(self) -> int:
+        """Channels of one local-correlation group: the window's size."""
+        h, w = self.correlation_windows[0]
+        return h * w
+
+
+@dataclass(frozen=True)
+class BiDAStereoConfig:
+    """The whole model: RAFT on the right view plus the stereo network."""
+
+    raft: RAFTConfig = field(default_factory=RAFTConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    iters: int = 20  # refinement iterations at 1/4; half as many at 1/8 and at 1/16
+    pad_multiple: int = 32  # frames are padded to multiples of this
+    min_padded_size: int = 128  # RAFT's 4-level pyramid needs padded sides of at least this

@@ -1,0 +1,189 @@
+"""A weight-free optical-flow backend: OpenCV's Dense Inverse Search (DIS, Kroeger et al. 2016).
+
+RAFT is the flow the released checkpoints were trained with (spec section 1); DIS is a fast
+classical alternative for when RAFT's weights or its run time are not wanted. It needs no
+weights and runs on the CPU, whatever the frames' device.
+
+Convention: OpenCV's ``calc(previous, next)`` returns ``f`` with ``previous(x) ~ next(x + f)``,
+the same relation as spec section 1's ``RAFT(a, b)``, so ``backward[i] = calc(R[i], R[i+1])``
+and ``forward[i] = calc(R[i+1], R[i])``. A flow computed at a working resolution of
+``h x w`` pixels is rescaled to full-resolution pixels (``x * W / w``, ``y * H / h``) and then
+brought to 1/4 resolution exactly as RAFT's is: ``0.25 * interp(f, (H // 4, W // 4))``,
+bilinear with ``align_corners=True``.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..errors import InputError, ShapeError
+from ..ops import resize_flow
+from .base import FlowBackend
+
+#: OpenCV's DIS presets, by name: each trades accuracy for speed.
+PRESETS: dict[str, int] = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+#: DIS refuses images with both sides under 12 pixels; working images keep at least this.
+MIN_WORKING_SIDE = 16
+
+#: ITU-R BT.601 luma weights of (R, G, B), as OpenCV's ``COLOR_RGB2GRAY`` uses.
+_LUMA_WEIGHTS = (0.299, 0.587, 0.114)
+
+# A cached pair: its key is (first frame id, second frame id, padded height, padded width).
+_PairKey = tuple[int, int, int, int]
+
+
+class DISFlow(FlowBackend):
+    """Forward and backward flows of consecutive frames by OpenCV's DIS, on grey images.
+
+    Args:
+        preset: ``"ultrafast"``, ``"fast"`` or ``"medium"`` (OpenCV's presets).
+        working_scale: the flow is computed on frames resized by this factor in ``(0, 1]``
+            (area interpolation), then rescaled; smaller is faster and smoother. Working sides
+            are never below ``MIN_WORKING_SIDE`` pixels (nor above the frame's).
+        finest_scale: finest pyramid level DIS refines to (0 is the working resolution);
+            ``None`` keeps the preset's (1 for "medium", 2 for the others).
+        variational_refinement_iterations: iterations of the variational refinement after
+            each pyramid level (0 turns it off); ``None`` keeps the preset's (5, or 0 for
+            "ultrafast").
+        cache_size: how many pairs' flows are kept, keyed by their ``frame_ids``, so that
+            overlapping chunks of one video compute each pair once; 0 disables the cache.
+            Each pair holds ``H * W`` bytes (two 1/4-resolution float32 flows). Grey images are
+            not cached: with the flows cached, a frame is converted about once anyway.
+    """
+
+    name = "dis"
+
+    def __init__(
+        self,
+        preset: str = "medium",
+        *,
+        working_scale: float = 1.0,
+        finest_scale: int | None = None,
+        variational_refinement_iterations: int | None = None,
+        cache_size: int = 64,
+    ) -> None:
+        if preset not in PRESETS:
+            raise InputError(
+                f"unknown DIS preset {preset!r}; choose one of " + ", ".join(repr(name) for name in PRESETS)
+            )
+        if not 0.0 < working_scale <= 1.0:
+            raise InputError(f"working_scale must be in (0, 1], got {working_scale}")
+        if finest_scale is not None and finest_scale < 0:
+            raise InputError(f"finest_scale must be 0 or more, got {finest_scale}")
+        if variational_refinement_iterations is not None and variational_refinement_iterations < 0:
+            raise InputError(
+                f"variational_refinement_iterations must be 0 or more, got {variational_refinement_iterations}"
+            )
+        if cache_size < 0:
+            raise InputError(f"cache_size must be 0 or more, got {cache_size}")
+        self.preset = preset
+        self.working_scale = working_scale
+        self.cache_size = cache_size
+        self._estimator = cv2.DISOpticalFlow_create(PRESETS[preset])
+        if finest_scale is not None:
+            self._estimator.setFinestScale(finest_scale)
+        if variational_refinement_iterations is not None:
+            self._estimator.setVariationalRefinementIterations(variational_refinement_iterations)
+        self._cache: OrderedDict[_PairKey, tuple[Tensor, Tensor]] = OrderedDict()
+
+    def compute(
+        self, frames: Tensor, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Return ``(forward, backward)`` flows of the pairs ``(i, i + 1)`` for ``i`` in ``pairs``."""
+        _, height, width = _check_inputs(frames, pairs, frame_ids)
+        keys: list[_PairKey | None] = [
+            (int(frame_ids[i]), int(frame_ids[i + 1]), height, width) if frame_ids is not None else None
+            for i in pairs
+        ]
+        missing = [i for i, key in zip(pairs, keys) if key is None or key not in self._cache]
+        computed = dict(zip(missing, self._compute_pairs(frames, missing)))
+
+        results: list[tuple[Tensor, Tensor]] = []
+        for i, key in zip(pairs, keys):
+            if i in computed:
+                results.append(computed[i])
+            else:
+                self._cache.move_to_end(key)
+                results.append(self._cache[key])
+        if self.cache_size > 0:  # after the look-ups, so that no pair asked for now is evicted first
+            for i, key in zip(pairs, keys):
+                if key is not None and i in computed:
+                    self._remember(key, computed[i])
+
+        empty = torch.empty(0, 2, height // 4, width // 4, dtype=torch.float32)
+        forward = torch.stack([flows[0] for flows in results]) if results else empty
+        backward = torch.stack([flows[1] for flows in results]) if results else empty
+        return forward.to(frames.device), backward.to(frames.device)
+
+    def reset(self) -> None:
+        """Forget the cached flows (a new video starts)."""
+        self._cache.clear()
+
+    def _remember(self, key: _PairKey, pair_flows: tuple[Tensor, Tensor]) -> None:
+        """Cache one pair's flows, dropping the least recently used pair beyond ``cache_size``."""
+        self._cache[key] = pair_flows
+        self._cache.move_to_end(key)
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+
+    def _compute_pairs(self, frames: Tensor, pairs: Sequence[int]) -> list[tuple[Tensor, Tensor]]:
+        """Run DIS both ways on each pair; return CPU ``([2, H/4, W/4], [2, H/4, W/4])`` per pair."""
+        if not pairs:
+            return []
+        height, width = frames.shape[-2:]
+        working_height = _working_side(height, self.working_scale)
+        working_width = _working_side(width, self.working_scale)
+        needed = sorted(set(pairs) | {i + 1 for i in pairs})
+        grey_images = dict(zip(needed, _to_grey(frames[needed], working_height, working_width)))
+
+        flows = []
+        for i in pairs:
+            flows.append(self._estimator.calc(grey_images[i + 1], grey_images[i], None))  # forward
+            flows.append(self._estimator.calc(grey_images[i], grey_images[i + 1], None))  # backward
+        working_flows = torch.from_numpy(np.stack(flows)).permute(0, 3, 1, 2)
+        # Working pixels -> full-resolution pixels -> 1/4-resolution pixels (spec section 1).
+        units = torch.tensor([width / working_width, height / working_height], dtype=torch.float32)
+        quarter_flows = resize_flow(working_flows * units.view(1, 2, 1, 1), (height // 4, width // 4), 0.25)
+        # Cloned so that each cached pair holds only its own memory, not the whole batch's.
+        return [(quarter_flows[2 * k].clone(), quarter_flows[2 * k + 1].clone()) for k in range(len(pairs))]
+
+
+def _check_inputs(frames: Tensor, pairs: Sequence[int], frame_ids: Sequence[int] | None) -> tuple[int, int, int]:
+    """Check the arguments of ``compute``; return ``(T, H, W)``."""
+    if frames.ndim != 4 or frames.shape[1] != 3:
+        raise ShapeError(f"DIS flow expects frames of shape [T, 3, H, W], got {tuple(frames.shape)}")
+    num_frames, _, height, width = frames.shape
+    bad_pairs = [i for i in pairs if not 0 <= i < num_frames - 1]
+    if bad_pairs:
+        raise InputError(
+            f"pair indices must be in [0, {num_frames - 1}) for {num_frames} frames, got {bad_pairs}"
+        )
+    if frame_ids is not None and len(frame_ids) != num_frames:
+        raise InputError(f"frame_ids has {len(frame_ids)} entries for {num_frames} frames")
+    return num_frames, height, width
+
+
+def _working_side(side: int, scale: float) -> int:
+    """The side length DIS works at: ``side * scale``, at least ``MIN_WORKING_SIDE``, at most ``side``."""
+    return min(side, max(MIN_WORKING_SIDE, round(side * scale)))
+
+
+def _to_grey(frames: Tensor, height: int, width: int) -> list[np.ndarray]:
+    """RGB float ``[N, 3, H, W]`` in ``[0, 255]`` -> ``N`` grey uint8 images of ``height x width``."""
+    weights = torch.tensor(_LUMA_WEIGHTS, dtype=torch.float32, device=frames.device)
+    grey = torch.tensordot(weights, frames.float(), dims=([0], [1]))
+    grey = grey.round_().clamp_(0, 255).to(torch.uint8).cpu().numpy()
+    if grey.shape[1:] == (height, width):
+        return list(grey)
+    return [cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA) for image in grey]

@@ -1,0 +1,103 @@
+"""The paper's flow backend: RAFT on the right view, as the released checkpoints were trained.
+
+All ``2 (T - 1)`` flows of a chunk are computed in batches; every frame is encoded once (both
+directions of a pair share it, and with ``frame_ids`` so do consecutive calls), and the
+correlation volume of ``b -> a`` is the transpose of that of ``a -> b``.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from ..network.raft import RAFT, CorrelationPyramid, EncodedFrames
+from ..ops import resize_flow
+from .base import FlowBackend
+
+
+class RAFTFlow(FlowBackend):
+    """RAFT flows brought to 1/4 resolution (``0.25 * interp(f, (H/4, W/4))``, spec section 1).
+
+    ``pairs_per_batch`` bounds how many pairs are refined together (each pair is two flows):
+    larger is faster on a GPU and costs memory ``~ pairs * (H W / 64)^2`` for the volumes.
+    ``cached_frames`` is how many frame encodings are kept between calls (by ``frame_ids``).
+    """
+
+    name = "raft"
+
+    def __init__(self, network: RAFT, *, pairs_per_batch: int = 4, cached_frames: int = 2) -> None:
+        if pairs_per_batch < 1:
+            raise ValueError(f"pairs_per_batch must be at least 1, got {pairs_per_batch}")
+        self.network = network.eval()
+        self.pairs_per_batch = pairs_per_batch
+        self.cached_frames = cached_frames
+        self._encodings: OrderedDict[int, EncodedFrames] = OrderedDict()
+        #: Frames encoded so far (for tests and profiling: shows that caching works).
+        self.frames_encoded = 0
+
+    def to(self, device: torch.device | str) -> RAFTFlow:
+        self.network.to(device)
+        self.reset()
+        return self
+
+    def reset(self) -> None:
+        self._encodings.clear()
+
+    @torch.inference_mode()
+    def compute(
+        self, frames: Tensor, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
+    ) -> tuple[Tensor, Tensor]:
+        height, width = frames.shape[-2:]
+        size = (height // 4, width // 4)
+        if not pairs:
+            empty = frames.new_zeros((0, 2, *size))
+            return empty, empty.clone()
+        encoded = self._encode(frames, sorted({i for p in pairs for i in (p, p + 1)}), frame_ids)
+        forward, backward = [], []
+        for start in range(0, len(pairs), self.pairs_per_batch):
+            batch = pairs[start : start + self.pairs_per_batch]
+            first = _stack([encoded[i] for i in batch])
+            second = _stack([encoded[i + 1] for i in batch])
+            volume = CorrelationPyramid.volume(first.features, second.features)  # first -> second
+            reverse = volume.permute(0, 3, 4, 1, 2)  # second -> first: the same dot products
+            sources = _stack([first, second])
+            pyramid = self.network.pyramid(torch.cat([volume, reverse]))
+            flows = resize_flow(self.network.refine(sources, pyramid), size, 0.25)
+            backward.append(flows[: len(batch)])  # RAFT(R[i], R[i+1])
+            forward.append(flows[len(batch) :])  # RAFT(R[i+1], R[i])
+        return torch.cat(forward).float(), torch.cat(backward).float()
+
+    def _encode(self, frames: Tensor, needed: list[int], frame_ids: Sequence[int] | None) -> dict[int, EncodedFrames]:
+        """Encodings of the needed frame positions, from the cache where ``frame_ids`` allow."""
+        found: dict[int, EncodedFrames] = {}
+        missing = []
+        for position in needed:
+            cached = self._encodings.get(frame_ids[position]) if frame_ids is not None else None
+            if cached is None:
+                missing.append(position)
+            else:
+                found[position] = cached
+        for start in range(0, len(missing), 2 * self.pairs_per_batch):
+            chunk = missing[start : start + 2 * self.pairs_per_batch]
+            batch = self.network.encode(frames[chunk])
+            self.frames_encoded += len(chunk)
+            for offset, position in enumerate(chunk):
+                found[position] = _select(batch, offset)
+        if frame_ids is not None:
+            for position in needed:
+                self._encodings[frame_ids[position]] = found[position]
+                self._encodings.move_to_end(frame_ids[position])
+            while len(self._encodings) > self.cached_frames:
+                self._encodings.popitem(last=False)
+        return found
+
+
+def _select(batch: EncodedFrames, index: int) -> EncodedFrames:
+    return EncodedFrames(*(t[index : index + 1] for t in (batch.features, batch.hidden, batch.context)))
+
+
+def _stack(items: Sequence[EncodedFrames]) -> EncodedFrames:
+    return EncodedFrames(*(torch.cat(parts) for parts in zip(*((e.features, e.hidden, e.context) for e in items))))

@@ -1,0 +1,150 @@
+"""Checking and normalising the frames users pass in, before any work is done.
+
+Accepted: a whole video as a tensor or numpy array ``[T, 3, H, W]`` or ``[T, H, W, 3]``, or
+any iterable of frames ``[3, H, W]`` / ``[H, W, 3]``; uint8 or floating point, RGB values in
+``[0, 255]``. Everything comes out as float32 ``[3, H, W]`` CPU tensors, checked one by one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from typing import Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .errors import InputError, ShapeError
+
+#: A frame: ``[3, H, W]`` or ``[H, W, 3]``; a video: ``[T, 3, H, W]`` or ``[T, H, W, 3]``.
+FrameLike = Union[Tensor, np.ndarray]
+VideoLike = Union[Tensor, np.ndarray, Iterable[FrameLike]]
+
+_FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+def _as_tensor(x: FrameLike, what: str) -> Tensor:
+    if isinstance(x, np.ndarray):
+        if x.dtype != np.uint8 and not np.issubdtype(x.dtype, np.floating):
+            raise InputError(f"{what} has dtype {x.dtype}; expected uint8 or floating point RGB in [0, 255]")
+        return torch.from_numpy(np.ascontiguousarray(x))
+    if isinstance(x, Tensor):
+        return x.detach()
+    raise InputError(f"{what} is a {type(x).__name__}; expected a torch.Tensor or numpy.ndarray")
+
+
+def _channels_first(x: Tensor, what: str, prefer_last: bool) -> Tensor:
+    """``[..., 3, H, W]`` or ``[..., H, W, 3]`` -> ``[..., 3, H, W]``."""
+    first, last = x.shape[-3] == 3, x.shape[-1] == 3
+    if first and last:
+        first = not prefer_last
+    if first:
+        return x
+    if last:
+        return x.movedim(-1, -3)
+    layout = "[T, 3, H, W] or [T, H, W, 3]" if x.dim() == 4 else "[3, H, W] or [H, W, 3]"
+    raise ShapeError(f"{what} has shape {tuple(x.shape)}; expected {layout} with 3 RGB channels")
+
+
+def _checked(x: Tensor, what: str) -> Tensor:
+    """Dtype and value checks; returns float32 on the CPU."""
+    if x.dtype != torch.uint8 and x.dtype not in _FLOAT_DTYPES:
+        raise InputError(f"{what} has dtype {x.dtype}; expected uint8 or floating point RGB in [0, 255]")
+    integral = x.dtype == torch.uint8
+    x = x.to("cpu", torch.float32)
+    if not integral:
+        if not bool(torch.isfinite(x).all()):
+            raise InputError(f"{what} contains NaN or infinite values")
+        low, high = float(x.min()), float(x.max())
+        if low < 0 or high > 255:
+            raise InputError(
+                f"{what} has values in [{low:g}, {high:g}]; expected RGB in [0, 255] "
+                "(multiply frames in [0, 1] by 255)"
+            )
+    return x
+
+
+def video_frames(video: VideoLike, side: str) -> Iterator[Tensor]:
+    """Yield the frames of one view as checked float32 ``[3, H, W]`` tensors.
+
+    A whole tensor or array is checked at once (so errors come before any work); the frames
+    of an iterable are checked as they arrive. ``side`` ("left" or "right") names the view in
+    error messages. Sizes must stay constant.
+    """
+    if isinstance(video, (Tensor, np.ndarray)):
+        tensor = _as_tensor(video, f"{side} video")
+        if tensor.dim() != 4:
+            raise ShapeError(
+                f"{side} video has shape {tuple(tensor.shape)}; expected [T, 3, H, W] or [T, H, W, 3] "
+                "(pass a single frame as a batch of one)"
+            )
+        if tensor.shape[0] == 0:
+            raise InputError(f"{side} video has no frames")
+        tensor = _checked(_channels_first(tensor, f"{side} video", prefer_last=isinstance(video, np.ndarray)), f"{side} video")
+        _check_size(tensor.shape[-2:], f"{side} video")
+        yield from tensor.unbind(0)
+        return
+    if isinstance(video, (str, bytes)) or not isinstance(video, Iterable):
+        raise InputError(
+            f"{side} video is a {type(video).__name__}; expected a tensor, a numpy array or an iterable of frames "
+            "(use bidastereo.io to read files)"
+        )
+    size = None
+    for index, frame in enumerate(video):
+        what = f"{side} frame {index}"
+        tensor = _as_tensor(frame, what)
+        if tensor.dim() != 3:
+            raise ShapeError(f"{what} has shape {tuple(tensor.shape)}; expected [3, H, W] or [H, W, 3]")
+        tensor = _checked(_channels_first(tensor, what, prefer_last=isinstance(frame, np.ndarray)), what)
+        if size is None:
+            size = tensor.shape[-2:]
+            _check_size(size, what)
+        elif tensor.shape[-2:] != size:
+            raise ShapeError(f"{what} is {tuple(tensor.shape[-2:])} (H, W) but earlier frames are {tuple(size)}")
+        yield tensor
+
+
+def _check_size(size: torch.Size, what: str) -> None:
+    if size[0] < 1 or size[1] < 1:
+        raise ShapeError(f"{what} has empty frames of size {tuple(size)} (H, W)")
+
+
+def stereo_pairs(left: VideoLike, right: VideoLike) -> Iterator[tuple[Tensor, Tensor]]:
+    """Yield ``(left, right)`` frame pairs, checking that both views agree in size and length."""
+    left_frames, right_frames = video_frames(left, "left"), video_frames(right, "right")
+    _check_lengths(left, right)
+    count = 0
+    while True:
+        left_frame = next(left_frames, None)
+        right_frame = next(right_frames, None)
+        if left_frame is None or right_frame is None:
+            if left_frame is not None or right_frame is not None:
+                ended, other = ("left", "right") if left_frame is None else ("right", "left")
+                raise InputError(f"{ended} video ended after {count} frames but {other} has more")
+            if count == 0:
+                raise InputError("the videos have no frames")
+            return
+        if left_frame.shape != right_frame.shape:
+            raise ShapeError(
+                f"frame {count}: left is {tuple(left_frame.shape[-2:])} but right is {tuple(right_frame.shape[-2:])} (H, W)"
+            )
+        yield left_frame, right_frame
+        count += 1
+
+
+def _check_lengths(left: VideoLike, right: VideoLike) -> None:
+    """Compare lengths up front when both are known (arrays, lists), so no work is wasted."""
+    try:
+        left_length, right_length = len(left), len(right)  # type: ignore[arg-type]
+    except TypeError:
+        return
+    if left_length != right_length:
+        raise InputError(f"left has {left_length} frames, right has {right_length}")
+
+
+def known_length(video: VideoLike) -> int | None:
+    """The number of frames when the container knows it, else None."""
+    try:
+        return len(video)  # type: ignore[arg-type]
+    except TypeError:
+        return None

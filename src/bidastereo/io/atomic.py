@@ -1,0 +1,104 @@
+"""Atomic file output: every writer of :mod:`bidastereo.io` goes through :class:`AtomicFile`.
+
+A writer fills a temporary file in the destination's folder and, once it is complete, renames it
+onto the destination with :func:`os.replace` (atomic on POSIX and Windows when both names are on
+one file system). A failed or interrupted write deletes the temporary file, so a reader never
+sees a partial output and an existing file is never half overwritten.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+from types import TracebackType
+
+from ..errors import InputError, OutputExistsError
+
+#: ``str`` or any :class:`os.PathLike` naming a file.
+PathLike = str | os.PathLike[str]
+
+
+def check_output_path(path: Path, *, overwrite: bool) -> None:
+    """Raise unless ``path`` is writable: its folder exists; it is absent, or ``overwrite``."""
+    if not path.parent.is_dir():
+        raise InputError(f"cannot write '{path}': the folder '{path.parent}' does not exist")
+    if path.is_dir():
+        raise InputError(f"cannot write '{path}': it is a folder")
+    if path.exists() and not overwrite:
+        raise OutputExistsError(f"'{path}' exists already; pass overwrite=True to replace it")
+
+
+class AtomicFile:
+    """A temporary file next to ``path`` that becomes ``path`` on :meth:`commit`.
+
+    Used as a context manager, it commits when the block ends normally and discards the
+    temporary file when the block raises. The temporary name starts with a dot and keeps the
+    destination's extension, so encoders that pick a format from the name (OpenCV) still work.
+    """
+
+    def __init__(self, path: PathLike, *, overwrite: bool = False) -> None:
+        self.path = Path(path)
+        self.overwrite = overwrite
+        check_output_path(self.path, overwrite=overwrite)
+        self.temporary_path = self._create_temporary_file()
+        self._finished = False
+
+    def _create_temporary_file(self) -> Path:
+        """Create an empty, uniquely named file next to the destination (mode from the umask)."""
+        while True:
+            name = f".{self.path.stem}.{secrets.token_hex(6)}.tmp{self.path.suffix}"
+            candidate = self.path.with_name(name)
+            try:
+                descriptor = os.open(candidate, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+            except FileExistsError:
+                continue
+            os.close(descriptor)
+            return candidate
+
+    def commit(self) -> Path:
+        """Flush the temporary file to disk and rename it onto the destination; returns it."""
+        if self._finished:
+            raise InputError(f"the output '{self.path}' was already committed or discarded")
+        try:
+            if self.path.exists() and not self.overwrite:
+                raise OutputExistsError(
+                    f"'{self.path}' appeared while it was being written; it was left untouched"
+                )
+            descriptor = os.open(self.temporary_path, os.O_RDONLY)
+            try:
+                os.fsync(descriptor)
+            finally:
+                os.close(descriptor)
+            os.replace(self.temporary_path, self.path)
+        except BaseException:
+            self.discard()
+            raise
+        self._finished = True
+        return self.path
+
+    def discard(self) -> None:
+        """Delete the temporary file; the destination is left as it was."""
+        self._finished = True
+        self.temporary_path.unlink(missing_ok=True)
+
+    def __enter__(self) -> AtomicFile:
+        return self
+
+    def __exit__(
+        self,
+        exception_type: type[BaseException] | None,
+        exception: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        if exception_type is None:
+            self.commit()
+        else:
+            self.discard()
+
+
+def write_bytes_atomically(path: PathLike, data: bytes, *, overwrite: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path written."""
+    with AtomicFile(path, overwrite=overwrite) as output:
+        output.temporary_path.write_bytes(data)
+    return output.path

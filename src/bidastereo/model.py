@@ -1,0 +1,258 @@
+"""``StereoVideoModel``: the front door. Load a checkpoint, predict disparity for stereo videos.
+
+Example::
+
+    model = StereoVideoModel.from_pretrained("bidastereo-sf-dr")   # or a path to a .pth/.safetensors
+    result = model.predict(left, right)                            # [T, 3, H, W] / [T, H, W, 3] RGB
+    result.disparity                                               # [T, H, W] float32, pixels
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from .config import BiDAStereoConfig
+from .errors import InputError
+from .flow import FlowBackend, create_flow_backend
+from .hub import resolve_checkpoint
+from .inputs import VideoLike, known_length, stereo_pairs
+from .network import RAFT, BiDAStereoNet
+from .ops import Padding
+from .schedule import Schedule, make_schedule
+from .streaming import WindowOptions, run_schedule
+from .weights import load_into, read_checkpoint
+
+logger = logging.getLogger(__name__)
+
+ProgressCallback = Callable[[int, "int | None"], None]
+
+
+@dataclass(frozen=True)
+class DisparityResult:
+    """What :meth:`StereoVideoModel.predict` returns."""
+
+    disparity: Tensor  # [T, H, W] float32 CPU, positive disparities in pixels of the input frames
+    settings: Mapping[str, object]  # iters, window, overlap, carry_state, schedule, flow, device
+    elapsed_seconds: float
+    num_frames: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "num_frames", int(self.disparity.shape[0]))
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.num_frames / self.elapsed_seconds if self.elapsed_seconds > 0 else float("inf")
+
+
+def default_device() -> torch.device:
+    """CUDA if available, else Apple's MPS, else the CPU."""
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+        return torch.device("mps")
+    return torch.device("cpu")
+
+
+class StereoVideoModel:
+    """BiDAStereo with a flow backend, on one device; runs on videos of any length.
+
+    Build it with :meth:`from_pretrained` (a checkpoint path or a registered name) or
+    :meth:`from_state_dict`. It holds no per-video state: one model serves many streams.
+    """
+
+    def __init__(
+        self,
+        network: BiDAStereoNet,
+        raft: RAFT | None = None,
+        *,
+        flow: str | FlowBackend = "raft",
+        device: torch.device | str | None = None,
+    ) -> None:
+        self.device = torch.device(device) if device is not None else default_device()
+        self.network = network.to(self.device).eval()
+        self.raft = raft.to(self.device).eval() if raft is not None else None
+        self.flow = self._flow_backend(flow)
+
+    @property
+    def config(self) -> BiDAStereoConfig:
+        return self.network.config
+
+    # ----------------------------------------------------------------------------- loading
+    @classmethod
+    def from_state_dict(
+        cls,
+        state: Mapping[str, Tensor],
+        *,
+        config: BiDAStereoConfig | None = None,
+        flow: str | FlowBackend = "raft",
+        device: torch.device | str | None = None,
+        source: str = "state dict",
+    ) -> StereoVideoModel:
+        """Build the networks for ``config`` and load ``state`` (authors' key layout) strictly."""
+        config = config or BiDAStereoConfig()
+        network, raft = BiDAStereoNet(config), RAFT(config.raft)
+        load_into({"raft": raft, "stereo": network}, state, source)
+        return cls(network, raft, flow=flow, device=device)
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        name_or_path: str | os.PathLike[str],
+        *,
+        flow: str | FlowBackend = "raft",
+        device: torch.device | str | None = None,
+        config: BiDAStereoConfig | None = None,
+        progress: bool = False,
+    ) -> StereoVideoModel:
+        """Load a checkpoint file (``.pth``, ``.pt``, ``.safetensors``) or a registered name.
+
+        Names (``bidastereo-sf``, ``bidastereo-sf-dr``; see :mod:`bidastereo.hub`) are downloaded
+        once into the cache directory (``$BIDASTEREO_CACHE``) and checked before use.
+        """
+        validate = _checkpoint_validator(config or BiDAStereoConfig())
+        path = resolve_checkpoint(name_or_path, validate=validate, progress=progress)
+        return cls.from_state_dict(
+            read_checkpoint(path), config=config, flow=flow, device=device, source=f"checkpoint {str(path)!r}"
+        )
+
+    def _flow_backend(self, flow: str | FlowBackend) -> FlowBackend:
+        if isinstance(flow, FlowBackend):
+            return flow.to(self.device)
+        if isinstance(flow, str):
+            return create_flow_backend(flow, raft=self.raft, device=self.device).to(self.device)
+        raise InputError(f"flow must be a backend name or a FlowBackend instance, got {type(flow).__name__}")
+
+    # ----------------------------------------------------------------------------- inference
+    def stream(
+        self,
+        left: VideoLike,
+        right: VideoLike,
+        *,
+        iters: int = 20,
+        window: int = 20,
+        overlap: int | None = None,
+        carry_state: bool | None = None,
+        schedule: str = "stream",
+        flow: str | FlowBackend | None = None,
+        progress: bool | ProgressCallback | None = None,
+    ) -> Iterator[tuple[int, Tensor]]:
+        """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
+
+        ``left``/``right``: tensors or arrays ``[T, 3, H, W]`` / ``[T, H, W, 3]``, or iterables of
+        ``[3, H, W]`` / ``[H, W, 3]`` frames (read lazily), uint8 or float RGB in ``[0, 255]``.
+        Holds about one window of frames, so the input may be unbounded. Outputs lag the input
+        by up to ``schedule.latency`` frames (bidirectional alignment needs future frames).
+        Settings are checked before any frame is read; see :meth:`predict` for their meaning.
+        """
+        plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow)
+        return self._stream(left, right, plan, options, backend, progress)
+
+    def _stream(self, left, right, plan, options, backend, progress) -> Iterator[tuple[int, Tensor]]:
+        pairs = stereo_pairs(left, right)
+        total = known_length(left)
+        report = _progress_reporter(progress, total)
+        minimum = self.config.min_padded_size
+        multiple = self.config.pad_multiple
+
+        def padding_for(height: int, width: int) -> Padding:
+            return Padding.for_size(height, width, multiple, minimum)
+
+        try:
+            for done, (index, disparity) in enumerate(
+                run_schedule(pairs, plan, self.network, backend, self.device, options, padding_for), start=1
+            ):
+                yield index, disparity
+                report(done)
+        finally:
+            report(None)
+
+    def predict(
+        self,
+        left: VideoLike,
+        right: VideoLike,
+        *,
+        iters: int = 20,
+        window: int = 20,
+        overlap: int | None = None,
+        carry_state: bool | None = None,
+        schedule: str = "stream",
+        flow: str | FlowBackend | None = None,
+        progress: bool | ProgressCallback | None = None,
+    ) -> DisparityResult:
+        """Disparity of every frame of a stereo video, ``result.disparity`` ``[T, H, W]``.
+
+        * ``iters``: refinement iterations at 1/4 resolution (even, >= 2; half as many at 1/8 and 1/16).
+        * ``window``: frames processed jointly. ``overlap``: frames consecutive windows share
+          (``"stream"`` only; default ``max(1, window // 5)``).
+        * ``carry_state``: start shared frames from the previous window's motion state
+          (default: on for ``"stream"``; ``"official"`` windows are always independent).
+        * ``schedule``: ``"stream"`` (overlapping windows, shared work) or ``"official"`` (the
+          authors' windowing exactly, ``window`` being their ``kernel_size``).
+        * ``flow``: a backend name or instance for this call (default: the model's).
+        * ``progress``: ``True`` for a tqdm bar, or a callable ``(frames_done, total_or_None)``.
+        """
+        plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow)
+        start = time.perf_counter()
+        frames = [disparity for _, disparity in self._stream(left, right, plan, options, backend, progress)]
+        elapsed = time.perf_counter() - start
+        settings = {
+            "iters": iters,
+            "window": plan.window_size,
+            "overlap": getattr(plan, "overlap", None),
+            "carry_state": options.carry_state,
+            "schedule": plan.name,
+            "flow": backend.name,
+            "device": str(self.device),
+        }
+        return DisparityResult(torch.stack(frames), settings, elapsed)
+
+    def _settings(self, iters, window, overlap, carry_state, schedule, flow) -> tuple[Schedule, WindowOptions, FlowBackend]:
+        """Validate every option before any work; one clear error for the first bad one."""
+        if isinstance(iters, bool) or not isinstance(iters, int) or iters < 2 or iters % 2:
+            raise InputError(f"iters must be an even integer >= 2 (half of it runs at 1/16 and 1/8), got {iters!r}")
+        if carry_state is not None and not isinstance(carry_state, bool):
+            raise InputError(f"carry_state must be True, False or None, got {carry_state!r}")
+        plan = make_schedule(schedule, window, overlap)
+        stream = plan.name == "stream"
+        if carry_state and not stream:
+            raise InputError("carry_state=True needs schedule='stream': the official schedule's windows are independent")
+        options = WindowOptions(iters, share_between_windows=stream, carry_state=stream if carry_state is None else carry_state)
+        backend = self.flow if flow is None else self._flow_backend(flow)
+        return plan, options, backend
+
+
+def _checkpoint_validator(config: BiDAStereoConfig) -> Callable[[os.PathLike[str]], None]:
+    """Check a downloaded file against the network's keys and shapes before it is kept."""
+
+    def validate(path: os.PathLike[str]) -> None:
+        load_into({"raft": RAFT(config.raft), "stereo": BiDAStereoNet(config)}, read_checkpoint(path), f"download {str(path)!r}")
+
+    return validate
+
+
+def _progress_reporter(progress: bool | ProgressCallback | None, total: int | None) -> Callable[[int | None], None]:
+    """A function called with the frames done so far, and with None once at the end."""
+    if progress is None or progress is False:
+        return lambda done: None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, unit="frame", desc="disparity")
+
+        def update(done: int | None) -> None:
+            if done is None:
+                bar.close()
+            else:
+                bar.update(done - bar.n)
+
+        return update
+    if callable(progress):
+        return lambda done: None if done is None else progress(done, total)
+    raise InputError(f"progress must be True, False, None or a callable, got {type(progress).__name__}")

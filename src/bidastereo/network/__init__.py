@@ -1,0 +1,6 @@
+"""The BiDAStereo networks, one module per part of the paper's figure."""
+
+from .cascade import BiDAStereoNet, CascadeOutput
+from .raft import RAFT
+
+__all__ = ["BiDAStereoNet", "CascadeOutput", "RAFT"]

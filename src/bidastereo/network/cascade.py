@@ -1,0 +1,138 @@
+"""BiDAStereo's stereo network: feature encoding and the coarse-to-fine cascade (spec 2-6).
+
+The right-view optical flow is an input here (computed by a flow backend), so that flows and
+per-frame features can be cached and shared between overlapping windows of a video.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..config import BiDAStereoConfig
+from ..ops import convex_upsample, resize, resize_flow
+from .alignment import TripleFrameCorrelation, align_neighbours
+from .encoder import ResidualEncoder
+from .update import MotionPropagationUpdate
+
+
+@dataclass(frozen=True)
+class CascadeOutput:
+    """What one window's refinement produces (sequence tensors are ``[b * T, ...]``)."""
+
+    disparity_flow: Tensor  # [bT, 1, H, W] signed x flow of the last iteration (disparity = -x)
+    predictions: tuple[Tensor, ...]  # every iteration's [bT, 1, H, W], only if asked for
+    motion_state_1_16: Tensor  # [bT, 48, h16, w16] motion state at the end of the 1/16 stage
+
+
+@dataclass(frozen=True)
+class _Scale:
+    """The tensors one scale of the cascade works with."""
+
+    correlation: TripleFrameCorrelation
+    hidden: Tensor
+    context: Tensor
+    flow_forward: Tensor
+    flow_backward: Tensor
+
+
+class BiDAStereoNet(nn.Module):
+    """Feature encoder (``fnet``) plus the shared update module (``update_block``)."""
+
+    def __init__(self, config: BiDAStereoConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or BiDAStereoConfig()
+        stereo = config.stereo
+        self.fnet = ResidualEncoder(stereo.encoder, "instance", last_stride=1, shortcut_always=True)
+        self.update_block = MotionPropagationUpdate(stereo)
+
+    def encode(self, images: Tensor) -> Tensor:
+        """RGB frames in ``[0, 255]`` ``[N, 3, H, W]`` -> features ``[N, 256, H/4, W/4]``, frame by frame."""
+        return self.fnet(2 * (images / 255.0) - 1.0)
+
+    def initial_motion_state(self, num_frames: int, height: int, width: int) -> Tensor:
+        return self.update_block.encoder.initial_state(num_frames, height, width)
+
+    def refine(
+        self,
+        left_features: Tensor,
+        right_features: Tensor,
+        flow_forward: Tensor,
+        flow_backward: Tensor,
+        frames: int,
+        iters: int,
+        *,
+        initial_motion_state: Tensor | None = None,
+        all_predictions: bool = False,
+    ) -> CascadeOutput:
+        """The cascade 1/16 -> 1/8 -> 1/4 with ``iters // 2``, ``iters // 2`` and ``iters`` iterations.
+
+        Features are ``[b * T, C, h4, w4]``, flows ``[b * (T - 1), 2, h4, w4]`` (1/4-res pixels).
+        ``initial_motion_state`` (``[bT, 48, h16, w16]``) replaces the learned initial state at
+        1/16, for a caller that carries state between windows.
+        """
+        scales = self._scales(left_features, right_features, flow_forward, flow_backward, frames)
+        height, width = 4 * left_features.shape[-2], 4 * left_features.shape[-1]
+        rate = self.config.stereo.upsample_rate
+        predictions: list[Tensor] = []
+
+        def keep(upsampled: Tensor, factor: int) -> None:
+            if all_predictions:
+                full = upsampled if factor == 1 else factor * resize(upsampled, (height, width))
+                predictions.append(full[:, :1])
+
+        coarse, middle, fine = scales
+        disparity = torch.zeros_like(coarse.hidden[:, :2])
+        state = initial_motion_state
+        stages = ((coarse, iters // 2, 4), (middle, iters // 2, 2), (fine, iters, 1))
+        state_1_16 = None
+        for index, (scale, count, factor) in enumerate(stages):
+            if index > 0:  # carry disparity (at the finer grid's units) and motion state
+                size = scale.hidden.shape[-2:]
+                disparity = resize_flow(upsampled, size, size[0] / upsampled.shape[-2])
+                state = resize(state, size)
+            hidden = scale.hidden
+            for step in range(count):
+                window = self.config.stereo.correlation_windows[step % 2]
+                disparity = torch.stack((disparity[:, 0], torch.zeros_like(disparity[:, 1])), dim=1)
+                corr = scale.correlation(disparity, window)
+                hidden, mask, delta, state = self.update_block(
+                    hidden, scale.context, corr, disparity, state, scale.flow_forward, scale.flow_backward, frames
+                )
+                disparity = disparity + delta
+                if step == count - 1 or all_predictions:
+                    upsampled = convex_upsample(disparity, mask, rate)
+                    keep(upsampled, factor)
+            if index == 0:
+                state_1_16 = state
+        return CascadeOutput(upsampled[:, :1], tuple(predictions), state_1_16)
+
+    def _scales(
+        self, left: Tensor, right: Tensor, flow_forward: Tensor, flow_backward: Tensor, frames: int
+    ) -> tuple[_Scale, _Scale, _Scale]:
+        """Right bank, context and flows at 1/16, 1/8 and 1/4 (spec section 3)."""
+        stereo = self.config.stereo
+        from_previous, from_next = align_neighbours(right, flow_forward, flow_backward, frames)
+        bank = (right, from_previous, from_next)
+        hidden, context = torch.split(left, [stereo.hidden_dim, stereo.context_dim], dim=1)
+        hidden, context = torch.tanh(hidden), torch.relu(context)
+        h4, w4 = left.shape[-2:]
+        scales = []
+        for pool in (4, 2, 1):
+            def down(x: Tensor) -> Tensor:
+                return x if pool == 1 else F.avg_pool2d(x, pool, stride=pool)
+
+            size = (h4 // pool, w4 // pool)
+            scales.append(
+                _Scale(
+                    TripleFrameCorrelation(down(left), tuple(down(x) for x in bank)),
+                    down(hidden),
+                    down(context),
+                    flow_forward if pool == 1 else resize_flow(flow_forward, size, 1 / pool),
+                    flow_backward if pool == 1 else resize_flow(flow_backward, size, 1 / pool),
+                )
+            )
+        return tuple(scales)

@@ -1,0 +1,136 @@
+"""Pure tensor primitives the networks are built from: sampling, warping, correlation,
+upsampling and padding. Each lives here once and is tested directly.
+
+Convention (every function here): tensors are NCHW; a 2-channel field holds ``(x, y)`` in that
+channel order, in pixels of the grid it lives on; pixel ``(x, y)`` is the centre of column ``x``
+and row ``y`` (``align_corners=True``: pixel 0 and pixel ``W - 1`` are the extreme sample
+positions); samples outside the image are zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def coordinate_grid(height: int, width: int, *, device: torch.device | None = None, dtype=torch.float32) -> Tensor:
+    """Pixel coordinates ``[2, H, W]``: channel 0 is x (column), channel 1 is y (row)."""
+    ys, xs = torch.meshgrid(
+        torch.arange(height, device=device, dtype=dtype),
+        torch.arange(width, device=device, dtype=dtype),
+        indexing="ij",
+    )
+    return torch.stack((xs, ys))
+
+
+def bilinear_sample(image: Tensor, coords: Tensor) -> Tensor:
+    """Sample ``image [N, C, H, W]`` at pixel coordinates ``coords [N, H', W', 2]`` -> ``[N, C, H', W']``.
+
+    Convention: coords are ``(x, y)`` absolute pixel positions; bilinear, zeros outside,
+    ``align_corners=True``; normalised as ``2x / max(W - 1, 1) - 1`` (likewise y), which equals
+    the authors' samplers wherever theirs is defined and stays finite for sides of length 1.
+    """
+    height, width = image.shape[-2:]
+    x, y = coords.unbind(-1)
+    grid = torch.stack((2 * x / max(width - 1, 1) - 1, 2 * y / max(height - 1, 1) - 1), dim=-1)
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+def warp(image: Tensor, flow: Tensor) -> Tensor:
+    """Backward-warp ``image [N, C, H, W]`` by ``flow [N, 2, H, W]``: ``out(p) = image(p + flow(p))``.
+
+    Convention: the output at pixel ``p`` is read from ``p + flow(p)`` of the input, so a flow of
+    ``(+s, 0)`` moves content ``s`` pixels to the left. Zero flow is the identity.
+    """
+    if image.shape[-2:] != flow.shape[-2:]:
+        raise ValueError(f"image size {tuple(image.shape[-2:])} differs from flow size {tuple(flow.shape[-2:])}")
+    grid = coordinate_grid(*flow.shape[-2:], device=flow.device, dtype=flow.dtype)
+    return bilinear_sample(image, (grid + flow).permute(0, 2, 3, 1))
+
+
+def local_correlation(left: Tensor, right: Tensor, window: tuple[int, int]) -> Tensor:
+    """Channel-mean correlation of ``left`` with ``right`` shifted over a ``window = (h, w)``.
+
+    Returns ``[N, h * w, H, W]``; channel ``i * w + j`` is ``mean_c left(p) * right(p + (j - w//2, i - h//2))``
+    (offsets row-major, dy outer). ``right`` is padded by replication, so shifts past the border
+    repeat the edge. Spec section 4.
+    """
+    win_h, win_w = window
+    pad_y, pad_x = win_h // 2, win_w // 2
+    height, width = left.shape[-2:]
+    padded = F.pad(right, (pad_x, pad_x, pad_y, pad_y), mode="replicate")
+    channels = [
+        (left * padded[:, :, dy : dy + height, dx : dx + width]).mean(dim=1, keepdim=True)
+        for dy in range(win_h)
+        for dx in range(win_w)
+    ]
+    return torch.cat(channels, dim=1)
+
+
+def convex_upsample(flow: Tensor, mask: Tensor, rate: int) -> Tensor:
+    """Upsample ``flow [N, 2, h, w]`` by ``rate`` as a convex combination of 3x3 neighbours.
+
+    ``mask [N, 9 * rate * rate, h, w]``: channel ``k * rate**2 + i * rate + j`` weights neighbour
+    ``k`` (3x3, row-major) for sub-pixel ``(i, j)``; softmax over the 9. Flow values are scaled by
+    ``rate`` (they become pixels of the finer grid). Output ``[N, 2, rate * h, rate * w]`` with
+    output pixel ``(rate * y + i, rate * x + j)`` from sub-cell ``(i, j)`` of cell ``(y, x)``.
+    """
+    batch, _, height, width = flow.shape
+    weights = torch.softmax(mask.view(batch, 1, 9, rate, rate, height, width), dim=2)
+    neighbours = F.unfold(rate * flow, kernel_size=3, padding=1).view(batch, 2, 9, 1, 1, height, width)
+    upsampled = (weights * neighbours).sum(dim=2)  # [N, 2, rate_i, rate_j, h, w]
+    return upsampled.permute(0, 1, 4, 2, 5, 3).reshape(batch, 2, rate * height, rate * width)
+
+
+def resize(x: Tensor, size: tuple[int, int]) -> Tensor:
+    """Bilinear resize with ``align_corners=True`` (the spec's ``interp``)."""
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+
+
+def resize_flow(flow: Tensor, size: tuple[int, int], scale: float) -> Tensor:
+    """Resize a flow field to ``size`` and multiply its values by ``scale`` (the grid's size ratio)."""
+    return scale * resize(flow, size)
+
+
+@dataclass(frozen=True)
+class Padding:
+    """Replicate padding of a frame to network-friendly sizes, and the crop that undoes it.
+
+    Amounts are split ``pad // 2`` before and ``pad - pad // 2`` after, on both axes, as in the
+    authors' procedure (spec section 7).
+    """
+
+    top: int
+    bottom: int
+    left: int
+    right: int
+
+    @classmethod
+    def for_size(cls, height: int, width: int, multiple: int = 32, minimum: int = 0) -> Padding:
+        """The padding that brings ``height x width`` to multiples of ``multiple``, at least ``minimum``."""
+
+        def target(n: int) -> int:
+            return max(-(-n // multiple) * multiple, -(-minimum // multiple) * multiple)
+
+        pad_y, pad_x = target(height) - height, target(width) - width
+        return cls(pad_y // 2, pad_y - pad_y // 2, pad_x // 2, pad_x - pad_x // 2)
+
+    def padded_size(self, height: int, width: int) -> tuple[int, int]:
+        return height + self.top + self.bottom, width + self.left + self.right
+
+    def pad(self, x: Tensor) -> Tensor:
+        """Pad the last two dimensions of ``x`` (any leading dims) by replicating the border."""
+        if self.top == self.bottom == self.left == self.right == 0:
+            return x
+        lead = x.shape[:-2]
+        flat = x.reshape(-1, 1, *x.shape[-2:]) if x.dim() != 4 else x
+        padded = F.pad(flat, (self.left, self.right, self.top, self.bottom), mode="replicate")
+        return padded.reshape(*lead, *padded.shape[-2:])
+
+    def crop(self, x: Tensor) -> Tensor:
+        """Remove the padding from the last two dimensions of ``x``."""
+        height, width = x.shape[-2:]
+        return x[..., self.top : height - self.bottom, self.left : width - self.right]

@@ -1,0 +1,153 @@
+"""Running the network over a video window by window, in bounded memory (docs/streaming.md).
+
+The engine follows a :class:`~bidastereo.schedule.Schedule` online: it reads frames lazily,
+runs each window, and emits every frame's disparity as soon as it is final. With the
+``"stream"`` schedule, features and flows of the frames two windows share are computed once,
+and the motion hidden state can be carried into the next window; with ``"official"`` every
+window is independent, as in the authors' procedure.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .flow.base import FlowBackend, check_flow_output
+from .network import BiDAStereoNet
+from .ops import Padding
+from .schedule import Schedule, Window
+
+
+@dataclass(frozen=True)
+class WindowOptions:
+    """How the engine runs the network (validated by the model before any work)."""
+
+    iters: int
+    share_between_windows: bool  # reuse features and flows of shared frames (stream schedule)
+    carry_state: bool  # start shared frames from the previous window's motion state
+    frames_per_batch: int = 8  # frames encoded together by the feature network
+
+
+class _WindowRunner:
+    """Runs one window at a time, keeping the caches that the next window can reuse."""
+
+    def __init__(
+        self, network: BiDAStereoNet, flow: FlowBackend, device: torch.device, padding: Padding, options: WindowOptions
+    ) -> None:
+        self.network, self.flow, self.device = network, flow, device
+        self.padding, self.options = padding, options
+        self.images: dict[int, tuple[Tensor, Tensor]] = {}  # frame -> padded (left, right), CPU
+        self.features: dict[int, tuple[Tensor, Tensor]] = {}  # frame -> (left, right) [1, C, h4, w4]
+        self.flows: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}  # (frame, next frame) -> (forward, backward)
+        self.states: dict[int, Tensor] = {}  # frame -> motion state at the end of 1/16 [1, 48, h16, w16]
+
+    def add_frame(self, index: int, left: Tensor, right: Tensor) -> None:
+        self.images[index] = (self.padding.pad(left), self.padding.pad(right))
+
+    def forget_before(self, frame: int | None) -> None:
+        """Drop everything about frames before ``frame`` (``None``: everything)."""
+        for cache in (self.images, self.features, self.states):
+            for key in [k for k in cache if frame is None or k < frame]:
+                del cache[key]
+        for key in [k for k in self.flows if frame is None or k[0] < frame]:
+            del self.flows[key]
+        if frame is None:
+            self.flow.reset()
+
+    @torch.inference_mode()
+    def run(self, window: Window) -> Tensor:
+        """The window's disparities ``[len(window), H, W]`` (float32, CPU, cropped)."""
+        frames = window.frames
+        if not self.options.share_between_windows:
+            self.features.clear()
+            self.flows.clear()
+            self.flow.reset()
+        self._encode([f for f in dict.fromkeys(frames) if f not in self.features])
+        left = torch.cat([self.features[f][0] for f in frames])
+        right = torch.cat([self.features[f][1] for f in frames])
+        forward, backward = self._pair_flows(frames)
+        initial_state = self._initial_state(frames, left.shape[-2:])
+        output = self.network.refine(
+            left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state
+        )
+        if self.options.carry_state:
+            for position, frame in enumerate(frames):
+                self.states[frame] = output.motion_state_1_16[position : position + 1]
+        disparity = self.padding.crop(output.disparity_flow[:, 0]).abs()
+        return disparity.to("cpu", torch.float32)
+
+    def _encode(self, frames: list[int]) -> None:
+        batch = self.options.frames_per_batch
+        for start in range(0, len(frames), batch):
+            chunk = frames[start : start + batch]
+            images = torch.stack([self.images[f][side] for side in (0, 1) for f in chunk]).to(self.device)
+            features = self.network.encode(images)
+            for offset, frame in enumerate(chunk):
+                self.features[frame] = (features[offset : offset + 1], features[len(chunk) + offset : len(chunk) + offset + 1])
+
+    def _pair_flows(self, frames: tuple[int, ...]) -> tuple[Tensor, Tensor]:
+        keys = list(zip(frames[:-1], frames[1:]))
+        todo = [p for p, key in enumerate(keys) if key not in self.flows]
+        if todo:
+            first = todo[0]
+            right = torch.stack([self.images[f][1] for f in frames[first:]]).to(self.device)
+            ids = list(frames[first:]) if self.options.share_between_windows else None
+            result = self.flow.compute(right, [p - first for p in todo], frame_ids=ids)
+            forward, backward = check_flow_output(self.flow, result, len(todo), *right.shape[-2:], self.device)
+            for offset, position in enumerate(todo):
+                self.flows[keys[position]] = (forward[offset : offset + 1], backward[offset : offset + 1])
+        if not keys:
+            height, width = self.features[frames[0]][0].shape[-2:]
+            empty = torch.zeros((0, 2, height, width), device=self.device)
+            return empty, empty
+        return (torch.cat([self.flows[k][0] for k in keys]), torch.cat([self.flows[k][1] for k in keys]))
+
+    def _initial_state(self, frames: tuple[int, ...], size: torch.Size) -> Tensor | None:
+        """Carried states for the frames that have one, the learned initial state for the rest."""
+        if not self.options.carry_state or not any(f in self.states for f in frames):
+            return None
+        height, width = size[0] // 4, size[1] // 4
+        fresh = self.network.initial_motion_state(1, height, width)
+        return torch.cat([self.states.get(f, fresh) for f in frames])
+
+
+def run_schedule(
+    pairs: Iterator[tuple[Tensor, Tensor]],
+    schedule: Schedule,
+    network: BiDAStereoNet,
+    flow: FlowBackend,
+    device: torch.device,
+    options: WindowOptions,
+    padding_for: Callable[[int, int], Padding],
+) -> Iterator[tuple[int, Tensor]]:
+    """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
+
+    ``pairs`` yields checked ``(left, right)`` float32 ``[3, H, W]`` frames; ``padding_for``
+    gives the padding for the frames' size. Holds the frames of about one window at a time.
+    """
+    runner: _WindowRunner | None = None
+    read, total = 0, None
+    index, previous, previous_output = 0, None, None
+    while True:
+        while total is None and read < schedule.frames_required(index):
+            pair = next(pairs, None)
+            if pair is None:
+                total = read
+                break
+            if runner is None:
+                runner = _WindowRunner(network, flow, device, padding_for(*pair[0].shape[-2:]), options)
+            runner.add_frame(read, *pair)
+            read += 1
+        current = schedule.window(index, total)
+        if previous is not None:
+            for position in schedule.emitted(previous, current, total):
+                yield previous.frames[position], previous_output[position]
+        if current is None:
+            runner.forget_before(None)
+            return
+        runner.forget_before(current.start)
+        previous, previous_output = current, runner.run(current)
+        index += 1

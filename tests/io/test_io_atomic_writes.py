@@ -1,0 +1,98 @@
+"""Every writer is atomic and refuses to overwrite unless asked; failures leave nothing behind."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bidastereo.errors import InputError, OutputExistsError
+from bidastereo.io import (
+    AtomicFile,
+    colorize_disparity,
+    write_npy_disparity,
+    write_pfm,
+    write_ply,
+    write_png16_disparity,
+    write_rgb_png,
+)
+from bidastereo.io import images as images_module
+
+DISPARITY = np.full((4, 6), 3.5, dtype=np.float32)
+IMAGE = np.full((4, 6, 3), 90, dtype=np.uint8)
+
+#: (file name, writer called as writer(path, overwrite=...)) for every file writer.
+WRITERS: list[tuple[str, Callable[..., Path]]] = [
+    ("disparity.png", lambda path, **options: write_png16_disparity(path, DISPARITY, **options)),
+    ("disparity.npy", lambda path, **options: write_npy_disparity(path, DISPARITY, **options)),
+    ("disparity.pfm", lambda path, **options: write_pfm(path, DISPARITY, **options)),
+    ("colour.png", lambda path, **options: write_rgb_png(path, colorize_disparity(DISPARITY, 8.0), **options)),
+    ("cloud.ply", lambda path, **options: write_ply(path, DISPARITY, IMAGE, 100.0, 0.1, **options)),
+]
+WRITER_IDS = [name for name, _ in WRITERS]
+
+
+@pytest.mark.parametrize(("name", "writer"), WRITERS, ids=WRITER_IDS)
+def test_writer_leaves_only_its_file(tmp_path: Path, name: str, writer: Callable[..., Path]) -> None:
+    assert writer(tmp_path / name) == tmp_path / name
+    assert [path.name for path in tmp_path.iterdir()] == [name]
+
+
+@pytest.mark.parametrize(("name", "writer"), WRITERS, ids=WRITER_IDS)
+def test_writer_refuses_to_overwrite(tmp_path: Path, name: str, writer: Callable[..., Path]) -> None:
+    path = tmp_path / name
+    path.write_bytes(b"original")
+    with pytest.raises(OutputExistsError, match=f"'.*{name}' exists already; pass overwrite=True"):
+        writer(path)
+    assert path.read_bytes() == b"original"
+    assert [entry.name for entry in tmp_path.iterdir()] == [name]
+    writer(path, overwrite=True)
+    assert path.read_bytes() != b"original"
+    assert [entry.name for entry in tmp_path.iterdir()] == [name]
+
+
+def test_failing_encoder_leaves_no_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken_encoder(*arguments: object) -> None:
+        raise RuntimeError("encoder crashed")
+
+    monkeypatch.setattr(images_module.cv2, "imencode", broken_encoder)
+    with pytest.raises(RuntimeError, match="encoder crashed"):
+        write_png16_disparity(tmp_path / "disparity.png", DISPARITY)
+    with pytest.raises(RuntimeError, match="encoder crashed"):
+        write_rgb_png(tmp_path / "colour.png", IMAGE)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_failure_midway_keeps_the_original(tmp_path: Path) -> None:
+    path = tmp_path / "result.bin"
+    path.write_bytes(b"original")
+    with pytest.raises(RuntimeError, match="disk full"):
+        with AtomicFile(path, overwrite=True) as output:
+            output.temporary_path.write_bytes(b"half of the new con")
+            assert output.temporary_path.parent == tmp_path
+            raise RuntimeError("disk full")
+    assert path.read_bytes() == b"original"
+    assert [entry.name for entry in tmp_path.iterdir()] == ["result.bin"]
+
+
+def test_atomic_file_keeps_extension_and_refuses_bad_destinations(tmp_path: Path) -> None:
+    output = AtomicFile(tmp_path / "frame.png")
+    assert output.temporary_path.suffix == ".png" and output.temporary_path.name.startswith(".")
+    output.discard()
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(InputError, match="does not exist"):
+        AtomicFile(tmp_path / "missing" / "frame.png")
+    with pytest.raises(InputError, match="it is a folder"):
+        AtomicFile(tmp_path, overwrite=True)
+
+
+def test_file_created_meanwhile_is_not_overwritten(tmp_path: Path) -> None:
+    path = tmp_path / "result.bin"
+    with pytest.raises(OutputExistsError, match="appeared while it was being written"):
+        with AtomicFile(path) as output:
+            output.temporary_path.write_bytes(b"new")
+            path.write_bytes(b"someone else's")
+    assert path.read_bytes() == b"someone else's"
+    assert [entry.name for entry in tmp_path.iterdir()] == ["result.bin"]
