@@ -134,6 +134,8 @@ def stereo_pairs(left: VideoLike, right: VideoLike) -> Iterator[tuple[Tensor, Te
 
 def _check_lengths(left: VideoLike, right: VideoLike) -> None:
     """Compare lengths up front when both are known (arrays, lists), so no work is wasted."""
+    if isinstance(left, (str, bytes)) or isinstance(right, (str, bytes)):
+        return  # not a video at all: video_frames says so
     try:
         left_length, right_length = len(left), len(right)  # type: ignore[arg-type]
     except TypeError:

@@ -133,3 +133,23 @@ def save_checkpoint(state: Mapping[str, Tensor], path: str | os.PathLike[str]) -
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+
+
+def convert_checkpoint(source: str | os.PathLike[str], destination: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+    """Check a ``.pth``/``.pt``/``.safetensors`` checkpoint against the network and save it as ``.safetensors``.
+
+    The output keeps the authors' key layout (aliased keys included), so it loads anywhere the
+    original does, without pickle.
+    """
+    from .config import BiDAStereoConfig
+    from .errors import OutputExistsError
+    from .network import RAFT, BiDAStereoNet
+
+    destination = Path(destination)
+    if destination.exists() and not overwrite:
+        raise OutputExistsError(f"{str(destination)!r} exists; pass overwrite=True (--overwrite) to replace it")
+    state = read_checkpoint(source)
+    config = BiDAStereoConfig()
+    load_into({"raft": RAFT(config.raft), "stereo": BiDAStereoNet(config)}, state, f"checkpoint {str(source)!r}")
+    save_checkpoint(state, destination)
+    return destination

@@ -22,26 +22,31 @@ from bidastereo.io import images as images_module
 
 DISPARITY = np.full((4, 6), 3.5, dtype=np.float32)
 IMAGE = np.full((4, 6, 3), 90, dtype=np.uint8)
+COLOURED = colorize_disparity(DISPARITY, max_disparity=8.0)
 
 #: (file name, writer called as writer(path, overwrite=...)) for every file writer.
 WRITERS: list[tuple[str, Callable[..., Path]]] = [
     ("disparity.png", lambda path, **options: write_png16_disparity(path, DISPARITY, **options)),
     ("disparity.npy", lambda path, **options: write_npy_disparity(path, DISPARITY, **options)),
     ("disparity.pfm", lambda path, **options: write_pfm(path, DISPARITY, **options)),
-    ("colour.png", lambda path, **options: write_rgb_png(path, colorize_disparity(DISPARITY, 8.0), **options)),
+    ("colour.png", lambda path, **options: write_rgb_png(path, COLOURED, **options)),
     ("cloud.ply", lambda path, **options: write_ply(path, DISPARITY, IMAGE, 100.0, 0.1, **options)),
 ]
 WRITER_IDS = [name for name, _ in WRITERS]
 
 
 @pytest.mark.parametrize(("name", "writer"), WRITERS, ids=WRITER_IDS)
-def test_writer_leaves_only_its_file(tmp_path: Path, name: str, writer: Callable[..., Path]) -> None:
+def test_writer_leaves_only_its_file(
+    tmp_path: Path, name: str, writer: Callable[..., Path]
+) -> None:
     assert writer(tmp_path / name) == tmp_path / name
     assert [path.name for path in tmp_path.iterdir()] == [name]
 
 
 @pytest.mark.parametrize(("name", "writer"), WRITERS, ids=WRITER_IDS)
-def test_writer_refuses_to_overwrite(tmp_path: Path, name: str, writer: Callable[..., Path]) -> None:
+def test_writer_refuses_to_overwrite(
+    tmp_path: Path, name: str, writer: Callable[..., Path]
+) -> None:
     path = tmp_path / name
     path.write_bytes(b"original")
     with pytest.raises(OutputExistsError, match=f"'.*{name}' exists already; pass overwrite=True"):

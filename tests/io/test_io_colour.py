@@ -59,7 +59,7 @@ def test_colorizer_fixes_the_scale_from_the_first_window_and_keeps_it() -> None:
 
 
 def test_colorizer_percentile_ignores_outliers() -> None:
-    disparity = np.full((10, 10), 20.0)
+    disparity = np.full((20, 20), 20.0)
     disparity[0, 0] = 1000.0
     colorizer = DisparityColorizer()
     colorizer.fix_scale(disparity)

@@ -25,7 +25,7 @@ def make_folders(
     right_names: list[str] | None = None,
     size: tuple[int, int] = (8, 12),
 ) -> tuple[Path, Path]:
-    """Two folders of solid-colour images: left frame i is (10 i, 100, 200), right (200, 100, 10 i)."""
+    """Folders of solid-colour images: left frame i is (10 i, 100, 200), right (200, 100, 10 i)."""
     left_dir, right_dir = root / "left", root / "right"
     left_dir.mkdir()
     right_dir.mkdir()
@@ -104,7 +104,8 @@ def test_unreadable_image_names_the_file(tmp_path: Path) -> None:
 def test_frame_of_another_size_names_the_file_and_both_sizes(tmp_path: Path) -> None:
     left_dir, right_dir = make_folders(tmp_path, ["1.png", "2.png"])
     write_image(left_dir / "2.png", solid_frame(6, 12, (0, 0, 0)))
-    with pytest.raises(ShapeError, match=r"'.*left.2\.png' is 6x12 \(HxW\).*first frame '.*1\.png' is 8x12"):
+    expected = r"'.*left.2\.png' is 6x12 \(HxW\), but the first frame '.*1\.png' is 8x12"
+    with pytest.raises(ShapeError, match=expected):
         list(StereoFrameFolders(left_dir, right_dir))
 
 
@@ -128,9 +129,9 @@ def test_resize_uses_area_when_shrinking_and_linear_when_growing(tmp_path: Path)
     image = np.random.default_rng(0).integers(0, 256, (8, 12, 3), dtype=np.uint8)
     write_image(left_dir / "1.png", image)
     write_image(right_dir / "1.png", image)
-    (small, _), = StereoFrameFolders(left_dir, right_dir, resize=(4, 6))
+    [(small, _)] = StereoFrameFolders(left_dir, right_dir, resize=(4, 6))
     np.testing.assert_array_equal(small, cv2.resize(image, (6, 4), interpolation=cv2.INTER_AREA))
-    (large, _), = StereoFrameFolders(left_dir, right_dir, resize=(16, 18))
+    [(large, _)] = StereoFrameFolders(left_dir, right_dir, resize=(16, 18))
     expected = cv2.resize(image, (18, 16), interpolation=cv2.INTER_LINEAR)
     np.testing.assert_array_equal(large, expected)
 

@@ -22,7 +22,7 @@ def scene() -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("binary", [True, False], ids=["binary", "ascii"])
-def test_ply_has_one_vertex_per_valid_pixel_at_the_right_place(tmp_path: Path, binary: bool) -> None:
+def test_ply_has_one_vertex_per_valid_pixel_in_place(tmp_path: Path, binary: bool) -> None:
     disparity, image = scene()
     path = write_ply(tmp_path / "cloud.ply", disparity, image, FOCAL_PX, BASELINE, binary=binary)
     header = path.read_bytes().split(b"end_header")[0].decode()

@@ -6,6 +6,7 @@ survive mp4v/MJPG compression within a few levels.
 
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 
 import cv2
@@ -172,6 +173,11 @@ def test_video_writer_leaves_nothing_when_abandoned(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="no frames were written"):
         with VideoWriter(path):
             pass
+    assert list(tmp_path.iterdir()) == []
+    dropped = VideoWriter(path)
+    dropped.write(left_frames(1)[0])
+    del dropped
+    gc.collect()
     assert list(tmp_path.iterdir()) == []
 
 

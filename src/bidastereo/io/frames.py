@@ -104,7 +104,9 @@ class StereoFrameFolders(StereoReader):
     :attr:`frame_names` are the left images' stems, for naming outputs after the inputs.
     """
 
-    def __init__(self, left_dir: PathLike, right_dir: PathLike, resize: FrameSize | None = None):
+    def __init__(
+        self, left_dir: PathLike, right_dir: PathLike, resize: FrameSize | None = None
+    ) -> None:
         super().__init__(resize)
         self.left_dir = Path(left_dir)
         self.right_dir = Path(right_dir)
@@ -196,7 +198,9 @@ class StereoVideoFiles(StereoReader):
     which one ended after how many frames.
     """
 
-    def __init__(self, left_path: PathLike, right_path: PathLike, resize: FrameSize | None = None):
+    def __init__(
+        self, left_path: PathLike, right_path: PathLike, resize: FrameSize | None = None
+    ) -> None:
         super().__init__(resize)
         self.left_path = Path(left_path)
         self.right_path = Path(right_path)
@@ -261,7 +265,7 @@ class SideBySideVideo(StereoReader):
     half. :attr:`frame_count` is the header's count, or ``None`` when it gives none.
     """
 
-    def __init__(self, path: PathLike, resize: FrameSize | None = None):
+    def __init__(self, path: PathLike, resize: FrameSize | None = None) -> None:
         super().__init__(resize)
         self.path = Path(path)
         self._frame_count, width = _probe_video(self.path, "side-by-side video")

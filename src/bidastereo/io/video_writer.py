@@ -26,7 +26,7 @@ class VideoWriter:
     ``codec`` is an OpenCV FourCC: ``"mp4v"`` (MPEG-4 Part 2, for ``.mp4``; the default) and
     ``"MJPG"`` (for ``.avi``) work with the ``opencv-python-headless`` wheels. Video codecs
     are lossy and usually need even frame sizes. Use it as a context manager, or call
-    :meth:`close` to finish the file.
+    :meth:`close` to finish the file; a writer discarded or dropped unclosed saves nothing.
     """
 
     def __init__(

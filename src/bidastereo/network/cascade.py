@@ -29,7 +29,7 @@ class CascadeOutput:
 
 
 @dataclass(frozen=True)
-class _Scale:
+class Scale:
     """The tensors one scale of the cascade works with."""
 
     correlation: TripleFrameCorrelation
@@ -74,7 +74,7 @@ class BiDAStereoNet(nn.Module):
         ``initial_motion_state`` (``[bT, 48, h16, w16]``) replaces the learned initial state at
         1/16, for a caller that carries state between windows.
         """
-        scales = self._scales(left_features, right_features, flow_forward, flow_backward, frames)
+        scales = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames)
         height, width = 4 * left_features.shape[-2], 4 * left_features.shape[-1]
         rate = self.config.stereo.upsample_rate
         predictions: list[Tensor] = []
@@ -110,9 +110,9 @@ class BiDAStereoNet(nn.Module):
                 state_1_16 = state
         return CascadeOutput(upsampled[:, :1], tuple(predictions), state_1_16)
 
-    def _scales(
+    def build_scales(
         self, left: Tensor, right: Tensor, flow_forward: Tensor, flow_backward: Tensor, frames: int
-    ) -> tuple[_Scale, _Scale, _Scale]:
+    ) -> tuple[Scale, Scale, Scale]:
         """Right bank, context and flows at 1/16, 1/8 and 1/4 (spec section 3)."""
         stereo = self.config.stereo
         from_previous, from_next = align_neighbours(right, flow_forward, flow_backward, frames)
@@ -127,7 +127,7 @@ class BiDAStereoNet(nn.Module):
 
             size = (h4 // pool, w4 // pool)
             scales.append(
-                _Scale(
+                Scale(
                     TripleFrameCorrelation(down(left), tuple(down(x) for x in bank)),
                     down(hidden),
                     down(context),

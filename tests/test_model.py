@@ -1,0 +1,140 @@
+"""StereoVideoModel: golden agreement through the public API, input checking, result object."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bidastereo import InputError, ShapeError, StereoVideoModel
+from bidastereo.network import RAFT, BiDAStereoNet
+
+
+@pytest.fixture(scope="module")
+def random_model():
+    """Randomly initialised networks: enough for everything but numerics against the authors."""
+    torch.manual_seed(0)
+    return StereoVideoModel(BiDAStereoNet(), RAFT(), device="cpu")
+
+
+def clip(frames=3, height=40, width=48, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    return (
+        torch.randint(0, 256, (frames, 3, height, width), generator=generator, dtype=torch.uint8),
+        torch.randint(0, 256, (frames, 3, height, width), generator=generator, dtype=torch.uint8),
+    )
+
+
+@pytest.mark.golden
+@pytest.mark.parametrize("layout", ["tensor", "numpy"])
+def test_predict_reproduces_the_authors_disparity(reference_model, golden_forward, layout):
+    left, right = golden_forward["left"], golden_forward["right"]
+    if layout == "numpy":
+        left, right = left.permute(0, 2, 3, 1).numpy(), right.permute(0, 2, 3, 1).numpy()
+    result = reference_model.predict(left, right, iters=4)
+    assert result.disparity.dtype == torch.float32 and result.disparity.device.type == "cpu"
+    error = (result.disparity - golden_forward["disparity"].abs()).abs()
+    assert error.max() <= 1e-3 and error.mean() <= 1e-4
+
+
+def test_result_reports_its_settings(random_model):
+    left, right = clip()
+    result = random_model.predict(left, right, iters=2)
+    assert result.disparity.shape == (3, 40, 48)
+    assert (result.disparity >= 0).all() and torch.isfinite(result.disparity).all()
+    assert result.num_frames == 3 and result.frames_per_second > 0
+    assert result.settings == {
+        "iters": 2, "window": 20, "overlap": 4, "carry_state": True, "schedule": "stream", "flow": "raft", "device": "cpu",
+    }
+
+
+@pytest.mark.parametrize("size", [(1, 1), (8, 8), (20, 30), (33, 97), (130, 40)])
+def test_small_and_odd_frames_work_and_are_finite(random_model, size):
+    """Padded sides under 128 px make the authors' RAFT return NaN; here they are padded further."""
+    left, right = clip(2, *size)
+    disparity = random_model.predict(left, right, iters=2).disparity
+    assert disparity.shape == (2, *size) and torch.isfinite(disparity).all()
+
+
+def test_a_single_frame_works(random_model):
+    left, right = clip(1)
+    disparity = random_model.predict(left, right, iters=2).disparity
+    assert disparity.shape == (1, 40, 48) and torch.isfinite(disparity).all()
+
+
+def test_uint8_float_and_layouts_agree(random_model):
+    left, right = clip(2)
+    reference = random_model.predict(left, right, iters=2).disparity
+    as_float = random_model.predict(left.float(), right.double(), iters=2).disparity
+    channels_last = random_model.predict(left.permute(0, 2, 3, 1).numpy(), right.permute(0, 2, 3, 1).numpy(), iters=2).disparity
+    frames = random_model.predict(list(left), (f.permute(1, 2, 0).numpy() for f in right), iters=2).disparity
+    for other in (as_float, channels_last, frames):
+        assert torch.equal(other, reference)
+
+
+def _frames_then_fail():
+    yield np.zeros((40, 48, 3), np.uint8)
+    yield np.zeros((40, 48, 3), np.uint8)
+
+
+@pytest.mark.parametrize(
+    "left, right, error, message",
+    [
+        (torch.zeros(2, 3, 8, 8), torch.zeros(3, 3, 8, 8), InputError, "left has 2 frames, right has 3"),
+        (torch.zeros(2, 3, 8, 8), torch.zeros(2, 3, 8, 9), ShapeError, r"left is \(8, 8\) but right is \(8, 9\)"),
+        (torch.zeros(0, 3, 8, 8), torch.zeros(0, 3, 8, 8), InputError, "left video has no frames"),
+        ([], [], InputError, "the videos have no frames"),
+        (torch.zeros(3, 8, 8), torch.zeros(3, 8, 8), ShapeError, r"left video has shape \(3, 8, 8\)"),
+        (torch.zeros(2, 4, 8, 8), torch.zeros(2, 4, 8, 8), ShapeError, "3 RGB channels"),
+        (torch.zeros(2, 3, 8, 8, dtype=torch.int32), torch.zeros(2, 3, 8, 8), InputError, "dtype torch.int32"),
+        (np.zeros((2, 8, 8, 3), np.uint16), np.zeros((2, 8, 8, 3), np.uint16), InputError, "dtype uint16"),
+        (torch.full((2, 3, 8, 8), 300.0), torch.zeros(2, 3, 8, 8), InputError, r"values in \[300, 300\]"),
+        (torch.full((2, 3, 8, 8), -1.0), torch.zeros(2, 3, 8, 8), InputError, "expected RGB in"),
+        (torch.zeros(2, 3, 8, 8), torch.full((2, 3, 8, 8), float("nan")), InputError, "right video contains NaN"),
+        (torch.zeros(2, 3, 8, 8), torch.full((2, 3, 8, 8), float("inf")), InputError, "NaN or infinite"),
+        (iter([torch.zeros(3, 8, 8)] * 3), iter([torch.zeros(3, 8, 8)] * 2), InputError, "right video ended after 2 frames but left has more"),
+        (iter([torch.zeros(3, 8, 8), torch.zeros(3, 8, 9)]), iter([torch.zeros(3, 8, 8)] * 2), ShapeError, r"left frame 1 is \(8, 9\)"),
+        (iter([torch.zeros(8, 8)]), iter([torch.zeros(8, 8)]), ShapeError, r"left frame 0 has shape \(8, 8\)"),
+        ("left.mp4", "right.mp4", InputError, "left video is a str"),
+        (iter([[1, 2, 3]]), iter([[1, 2, 3]]), InputError, "left frame 0 is a list"),
+    ],
+)
+def test_bad_input_gets_one_clear_error(random_model, left, right, error, message):
+    with pytest.raises(error, match=message):
+        random_model.predict(left, right, iters=2)
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"iters": 3}, "iters must be an even integer >= 2"),
+        ({"iters": 0}, "iters must be an even integer >= 2"),
+        ({"window": 0}, "window"),
+        ({"window": 5, "overlap": 5}, "overlap"),
+        ({"schedule": "fastest"}, "schedule"),
+        ({"schedule": "official", "window": 4, "carry_state": True}, "carry_state=True needs schedule='stream'"),
+        ({"carry_state": "yes"}, "carry_state must be True, False or None"),
+        ({"flow": "nope"}, "unknown flow backend 'nope'; registered backends: 'dis', 'raft'"),
+        ({"progress": 3}, "progress must be"),
+    ],
+)
+def test_bad_settings_are_rejected_before_any_work(random_model, options, message):
+    def never_read():
+        raise AssertionError("frames were read")
+        yield
+
+    with pytest.raises(Exception, match=message):
+        random_model.predict(never_read(), never_read(), **options)
+
+
+def test_progress_callback_sees_every_frame(random_model):
+    left, right = clip(3)
+    seen = []
+    random_model.predict(left, right, iters=2, window=2, overlap=1, progress=lambda done, total: seen.append((done, total)))
+    assert seen == [(1, 3), (2, 3), (3, 3)]
+
+
+def test_progress_bar(random_model, capsys):
+    left, right = clip(2)
+    random_model.predict(left, right, iters=2, progress=True)
+    assert "2/2" in capsys.readouterr().err
