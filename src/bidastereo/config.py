@@ -9,6 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(f"invalid configuration: {message}")
+
+
 @dataclass(frozen=True)
 class EncoderConfig:
     """Residual feature encoder (spec sections 1 and 2)."""
@@ -29,13 +34,13 @@ class RAFTConfig:
     motion_corr_dims: tuple[int, int] = (256, 192)  # convc1, convc2
     motion_flow_dims: tuple[int, int] = (128, 64)  # convf1, convf2
     head_dim: int = 256  # hidden width of the flow and mask heads
+    motion_dim: int = 128  # motion features passed to the GRU, the 2 flow channels included
     upsample_rate: int = 8  # RAFT works at 1/8 resolution
     iters: int = 10
 
-    @property
-    def motion_dim(self) -> int:
-        """Channels of the motion features, the 2 flow channels included."""
-        return self.hidden_dim
+    def __post_init__(self) -> None:
+        _require(self.hidden_dim + self.context_dim == self.encoder.output_dim,
+                 "RAFT hidden_dim + context_dim must equal the context encoder's output_dim")
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,12 @@ class StereoConfig:
     gru_kernel: int = 5  # every other GRU kernel, spatial and temporal
     head_dim: int = 256  # hidden width of the disparity and mask heads
     upsample_rate: int = 4  # convex upsampling rate of every scale
+
+    def __post_init__(self) -> None:
+        _require(self.hidden_dim + self.context_dim == self.encoder.output_dim,
+                 "stereo hidden_dim + context_dim must equal the feature encoder's output_dim")
+        sizes = {h * w for h, w in self.correlation_windows}
+        _require(len(sizes) == 1, "both correlation windows must have the same number of offsets")
 
     @property
     def corr_dim(self) -> int:

@@ -10,16 +10,16 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 from torch import Tensor, nn
 
 from .errors import CheckpointError
+from .io.atomic import check_output_path, write_bytes_atomically
 
 #: Checkpoint key prefix -> the part of the model it belongs to (the rest of the key is the
 #: part's own ``state_dict`` key). The empty prefix takes every key no other prefix claims.
@@ -46,10 +46,11 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Tensor]:
     else:
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
-        except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError, AttributeError) as error:
-            message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        except Exception as error:  # the weights-only unpickler raises almost anything on bad bytes
+            kind = "holds objects other than tensors" if isinstance(error, pickle.UnpicklingError) else "is corrupt"
             raise CheckpointError(
-                f"{str(path)!r} is not a PyTorch checkpoint that can be loaded safely ({message})"
+                f"{str(path)!r} is not a PyTorch checkpoint that can be loaded safely: it {kind} "
+                f"({type(error).__name__}); only state dicts of tensors are accepted"
             ) from None
     return _as_state_dict(state, path)
 
@@ -57,16 +58,24 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Tensor]:
 def _as_state_dict(state: object, path: Path) -> dict[str, Tensor]:
     if isinstance(state, Mapping) and "model" in state and isinstance(state["model"], Mapping):
         state = state["model"]
-    if not isinstance(state, Mapping) or not state:
+    if not isinstance(state, Mapping):
         raise CheckpointError(
             f"{str(path)!r} holds a {type(state).__name__}, not a state dict (a mapping of parameter names to tensors)"
         )
+    if not state:
+        raise CheckpointError(f"{str(path)!r} holds an empty state dict")
     not_tensors = [str(key) for key, value in state.items() if not isinstance(value, Tensor)]
     if not_tensors:
         raise CheckpointError(
             f"{str(path)!r} is not a state dict: {len(not_tensors)} entries are not tensors, e.g. {not_tensors[:3]}"
         )
-    return {str(key).removeprefix("module."): value for key, value in state.items()}
+    flat: dict[str, Tensor] = {}
+    for key, value in state.items():
+        name = str(key).removeprefix("module.")
+        if name in flat:
+            raise CheckpointError(f"{str(path)!r} holds {name!r} twice (with and without the 'module.' prefix)")
+        flat[name] = value
+    return flat
 
 
 def split_checkpoint(state: Mapping[str, Tensor]) -> dict[str, dict[str, Tensor]]:
@@ -119,20 +128,23 @@ def load_into(modules: Mapping[str, nn.Module], state: Mapping[str, Tensor], sou
     cast = {key: value.to(expected[key].dtype) for key, value in state.items()}
     for part, part_state in split_checkpoint(cast).items():
         modules[part].load_state_dict(part_state, strict=True)
+    # Keys naming one module (aliases such as norm3 / downsample.1) must have agreed.
+    loaded = join_checkpoint({part: module.state_dict() for part, module in modules.items()})
+    disagreeing = sorted(key for key, value in cast.items() if not torch.equal(loaded[key], value))
+    if disagreeing:
+        raise CheckpointError(
+            f"{source} gives different values to keys that name the same module: {_listing(disagreeing)}"
+        )
 
 
-def save_checkpoint(state: Mapping[str, Tensor], path: str | os.PathLike[str]) -> None:
+def save_checkpoint(state: Mapping[str, Tensor], path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
     """Write a state dict as ``.safetensors`` atomically (aliased tensors are stored as copies)."""
     path = Path(path)
+    if path.suffix.lower() not in SAFETENSORS_SUFFIXES:
+        raise CheckpointError(f"cannot save {str(path)!r}: checkpoints are written as .safetensors")
     tensors = {key: value.detach().to("cpu").contiguous().clone() for key, value in state.items()}
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent or ".")
-    os.close(handle)
-    try:
-        save_file(tensors, temporary, metadata={"format": "pt", "source": "bidastereo"})
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    data = save(tensors, metadata={"format": "pt", "source": "bidastereo"})
+    return write_bytes_atomically(path, data, overwrite=overwrite)
 
 
 def convert_checkpoint(source: str | os.PathLike[str], destination: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
@@ -142,14 +154,13 @@ def convert_checkpoint(source: str | os.PathLike[str], destination: str | os.Pat
     original does, without pickle.
     """
     from .config import BiDAStereoConfig
-    from .errors import OutputExistsError
     from .network import RAFT, BiDAStereoNet
 
     destination = Path(destination)
-    if destination.exists() and not overwrite:
-        raise OutputExistsError(f"{str(destination)!r} exists; pass overwrite=True (--overwrite) to replace it")
+    if destination.suffix.lower() not in SAFETENSORS_SUFFIXES:
+        raise CheckpointError(f"cannot convert to {str(destination)!r}: the output must end in .safetensors")
+    check_output_path(destination, overwrite=overwrite)  # before the (slow) read and check
     state = read_checkpoint(source)
     config = BiDAStereoConfig()
     load_into({"raft": RAFT(config.raft), "stereo": BiDAStereoNet(config)}, state, f"checkpoint {str(source)!r}")
-    save_checkpoint(state, destination)
-    return destination
+    return save_checkpoint(state, destination, overwrite=overwrite)

@@ -1,0 +1,301 @@
+"""The files ``bidastereo predict`` writes for each frame, and the rules for existing ones.
+
+Layout of the output folder (``NAME``: the left frame's stem for image folders,
+``frame_000000``, ``frame_000001``, ... for videos)::
+
+    OUT/predict.json              the settings that determine the values, for --resume
+    OUT/disparity/NAME.npy        float32 [H, W] (--format npy, the default)
+    OUT/disparity/NAME.png        16-bit PNG, disparity * 256 (--format png16)
+    OUT/disparity/NAME.pfm        float32 PFM (--format pfm)
+    OUT/depth/NAME.npy|.pfm       float32 depth (--depth)
+    OUT/viz/NAME.png              colourised disparity (--viz png)
+    OUT/viz.mp4                   the same as a video (--viz mp4)
+    OUT/pointcloud/NAME.ply       coloured point cloud (--ply FRAMES)
+
+Every file is written under a temporary name and renamed once complete (the writers of
+:mod:`bidastereo.io` do this), so an interrupted run leaves only complete files under these
+names. Existing files are refused, replaced (``overwrite``) or kept (``resume``): a resumed run
+recomputes every frame and writes only the files that are missing, which is exact because the
+recorded settings must match (see ``docs/cli.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Literal
+
+import numpy as np
+
+from .errors import InputError, OutputExistsError
+from .io import (
+    PNG16_MAX_DISPARITY,
+    AtomicFile,
+    DisparityColorizer,
+    VideoWriter,
+    disparity_to_depth,
+    write_npy_disparity,
+    write_pfm,
+    write_ply,
+    write_png16_disparity,
+    write_rgb_png,
+)
+
+logger = logging.getLogger(__name__)
+
+#: Disparity file formats and their file suffixes.
+DISPARITY_SUFFIXES: dict[str, str] = {"npy": ".npy", "png16": ".png", "pfm": ".pfm"}
+
+#: Float formats, the only ones depth is written in.
+FLOAT_FORMATS: tuple[str, ...] = ("npy", "pfm")
+
+#: Kinds of visualisation.
+VISUALISATIONS: tuple[str, ...] = ("png", "mp4")
+
+#: The run's settings file, compared on --resume.
+MANIFEST_NAME = "predict.json"
+
+#: What to do with output files that exist: refuse them, replace them, or keep them.
+ExistingPolicy = Literal["refuse", "overwrite", "keep"]
+
+_WRITERS: dict[str, Callable[..., Path]] = {
+    "npy": write_npy_disparity,
+    "png16": write_png16_disparity,
+    "pfm": write_pfm,
+}
+
+
+@dataclass(frozen=True)
+class OutputOptions:
+    """Which files to write for each frame (checked by the command line before any work)."""
+
+    formats: tuple[str, ...] = ("npy",)
+    depth: bool = False
+    focal: float | None = None
+    baseline: float | None = None
+    visualisations: tuple[str, ...] = ()
+    viz_max: float | None = None
+    viz_fps: float = 30.0
+    ply_frames: frozenset[int] = frozenset()
+
+    @property
+    def depth_formats(self) -> tuple[str, ...]:
+        """The requested float formats, or ``npy`` when only ``png16`` was asked for."""
+        return tuple(name for name in self.formats if name in FLOAT_FORMATS) or ("npy",)
+
+
+class PredictionWriter:
+    """Writes the outputs of each frame into ``folder`` as the frames arrive.
+
+    ``settings`` are recorded in :data:`MANIFEST_NAME` before the first file. Without
+    ``viz_max``, the colour scale is fixed from the first ``scale_frames`` frames, which are
+    held back until then. Use it as a context manager: a normal exit writes the held frames
+    and finishes the video; an exception discards the unfinished video.
+    """
+
+    def __init__(
+        self,
+        folder: Path,
+        options: OutputOptions,
+        settings: Mapping[str, object],
+        *,
+        existing: ExistingPolicy,
+        scale_frames: int,
+    ) -> None:
+        self.folder = folder
+        self.options = options
+        self.settings = dict(settings)
+        self.existing = existing
+        self.scale_frames = scale_frames
+        self.colorizer = DisparityColorizer(options.viz_max) if options.visualisations else None
+        self.files_written = 0
+        self.files_kept = 0
+        self._prepared = False
+        self._held: list[tuple[int, str, np.ndarray, np.ndarray | None]] = []
+        self._video: VideoWriter | None = None
+
+    # ----------------------------------------------------------------------------- paths
+    @property
+    def manifest_path(self) -> Path:
+        return self.folder / MANIFEST_NAME
+
+    @property
+    def video_path(self) -> Path:
+        return self.folder / "viz.mp4"
+
+    def _per_frame_kinds(self) -> list[tuple[str, str]]:
+        """``(subfolder, suffix)`` of every file written for each frame (point clouds aside)."""
+        kinds = [("disparity", DISPARITY_SUFFIXES[name]) for name in self.options.formats]
+        if self.options.depth:
+            kinds += [("depth", DISPARITY_SUFFIXES[name]) for name in self.options.depth_formats]
+        if "png" in self.options.visualisations:
+            kinds.append(("viz", ".png"))
+        return kinds
+
+    def frame_paths(self, index: int, name: str) -> list[Path]:
+        """Every file written for frame ``index`` named ``name``."""
+        paths = [self.folder / subfolder / f"{name}{suffix}" for subfolder, suffix in self._per_frame_kinds()]
+        if index in self.options.ply_frames:
+            paths.append(self.folder / "pointcloud" / f"{name}.ply")
+        return paths
+
+    def existing_outputs(self, names: Sequence[str] | None) -> list[Path]:
+        """Output files present now: those of ``names``, or any ``frame_*`` one when ``None``."""
+        found = [path for path in (self.manifest_path, self.video_path) if path.is_file()]
+        if names is None:
+            kinds = [*self._per_frame_kinds(), ("pointcloud", ".ply")]
+            for subfolder, suffix in kinds:
+                found += sorted((self.folder / subfolder).glob(f"frame_*{suffix}"))
+        else:
+            found += [path for index, name in enumerate(names) for path in self.frame_paths(index, name) if path.is_file()]
+        return found
+
+    # ----------------------------------------------------------------------------- checks
+    def check(self, names: Sequence[str] | None) -> None:
+        """Before any work: apply the policy for existing outputs (``names``: see above)."""
+        if self.folder.exists() and not self.folder.is_dir():
+            raise InputError(f"--out '{self.folder}' is a file, not a folder")
+        if self.existing == "overwrite":
+            return
+        present = self.existing_outputs(names)
+        if not present:
+            return
+        if self.existing == "refuse":
+            raise OutputExistsError(
+                f"'{self.folder}' holds outputs of an earlier run ({len(present)} files, e.g. "
+                f"'{present[0]}'); pass --resume to finish that run or --overwrite to replace them"
+            )
+        self._check_manifest(present)
+
+    def _check_manifest(self, present: list[Path]) -> None:
+        """--resume: the interrupted run must have recorded the same settings."""
+        if not self.manifest_path.is_file():
+            raise InputError(
+                f"cannot resume into '{self.folder}': it holds outputs (e.g. '{present[0]}') but "
+                f"no {MANIFEST_NAME}, so their settings are unknown; pass --overwrite instead"
+            )
+        try:
+            recorded = json.loads(self.manifest_path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise InputError(f"cannot resume: '{self.manifest_path}' is not valid JSON ({error})") from None
+        current = json.loads(json.dumps(self.settings))  # tuples become lists, as recorded
+        differences = [
+            f"{key}: {recorded.get(key)!r} then, {current.get(key)!r} now"
+            for key in sorted(set(recorded) | set(current))
+            if recorded.get(key) != current.get(key)
+        ]
+        if differences:
+            raise InputError(
+                f"cannot resume into '{self.folder}': the settings differ from the interrupted run's "
+                f"({'; '.join(differences)}); repeat its options, or pass --overwrite"
+            )
+        logger.info("resuming into %s: %d files exist and are kept", self.folder, len(present))
+
+    # ----------------------------------------------------------------------------- writing
+    def write(self, index: int, name: str, disparity: np.ndarray, left_image: np.ndarray | None) -> None:
+        """Write (or hold back, until the colour scale is fixed) the outputs of one frame.
+
+        ``left_image`` is the input-size RGB left frame; it is needed for point-cloud frames only.
+        """
+        self._check_png16_range(name, disparity)
+        if self.colorizer is not None and self.colorizer.max_disparity is None:
+            self._held.append((index, name, disparity, left_image))
+            if len(self._held) >= self.scale_frames:
+                self._release_held()
+            return
+        self._write_frame(index, name, disparity, left_image)
+
+    def _check_png16_range(self, name: str, disparity: np.ndarray) -> None:
+        """Refuse a frame a 16-bit PNG cannot hold before writing any of its files."""
+        if "png16" in self.options.formats and disparity.size and float(disparity.max()) > PNG16_MAX_DISPARITY:
+            raise InputError(
+                f"frame {name!r} has disparities up to {float(disparity.max()):.2f} px, more than a "
+                f"16-bit PNG holds ({PNG16_MAX_DISPARITY} px); use --format npy or pfm (float32)"
+            )
+
+    def _release_held(self) -> None:
+        """Fix the colour scale from the held frames, then write them."""
+        if not self._held:
+            return
+        scale = self.colorizer.fix_scale(np.stack([disparity for _, _, disparity, _ in self._held]))
+        logger.info("colour scale: 0 to %.3f px", scale)
+        held, self._held = self._held, []
+        for frame in held:
+            self._write_frame(*frame)
+
+    def _write_frame(self, index: int, name: str, disparity: np.ndarray, left_image: np.ndarray | None) -> None:
+        self._prepare()
+        options = self.options
+        for format_name in options.formats:
+            path = self.folder / "disparity" / f"{name}{DISPARITY_SUFFIXES[format_name]}"
+            self._save(path, _WRITERS[format_name], disparity)
+        if options.depth:
+            depth = disparity_to_depth(disparity, options.focal, options.baseline)
+            for format_name in options.depth_formats:
+                self._save(self.folder / "depth" / f"{name}{DISPARITY_SUFFIXES[format_name]}", _WRITERS[format_name], depth)
+        if self.colorizer is not None:
+            image = self.colorizer(disparity)
+            if "png" in options.visualisations:
+                self._save(self.folder / "viz" / f"{name}.png", write_rgb_png, image)
+            if self._video is not None:
+                self._video.write(image)
+        if index in options.ply_frames:
+            path = self.folder / "pointcloud" / f"{name}.ply"
+            self._save(path, write_ply, disparity, left_image, options.focal, options.baseline)
+
+    def _save(self, path: Path, writer: Callable[..., Path], *contents: object) -> None:
+        """``writer(path, *contents)``, unless the file exists and the policy keeps existing files."""
+        if self.existing == "keep" and path.is_file():
+            self.files_kept += 1
+            return
+        writer(path, *contents, overwrite=self.existing == "overwrite")
+        self.files_written += 1
+
+    def _prepare(self) -> None:
+        """Create the folders, record the settings and open the video, before the first file."""
+        if self._prepared:
+            return
+        self._prepared = True
+        subfolders = {subfolder for subfolder, _ in self._per_frame_kinds()}
+        if self.options.ply_frames:
+            subfolders.add("pointcloud")
+        for subfolder in sorted(subfolders):
+            (self.folder / subfolder).mkdir(parents=True, exist_ok=True)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if not (self.existing == "keep" and self.manifest_path.is_file()):
+            with AtomicFile(self.manifest_path, overwrite=self.existing == "overwrite") as output:
+                output.temporary_path.write_text(json.dumps(self.settings, indent=2) + "\n", encoding="utf-8")
+        if "mp4" in self.options.visualisations:
+            if self.existing == "keep" and self.video_path.is_file():
+                self.files_kept += 1
+            else:
+                self._video = VideoWriter(self.video_path, self.options.viz_fps, overwrite=self.existing == "overwrite")
+
+    def __enter__(self) -> PredictionWriter:
+        return self
+
+    def __exit__(
+        self,
+        exception_type: type[BaseException] | None,
+        exception: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        if exception_type is None:
+            try:
+                self._release_held()
+            except BaseException:
+                self._discard_video()
+                raise
+            if self._video is not None:
+                self._video.close()
+                self.files_written += 1
+        else:
+            self._discard_video()
+
+    def _discard_video(self) -> None:
+        if self._video is not None:
+            self._video.discard()

@@ -1,0 +1,31 @@
+"""Peak resident memory of streaming N synthetic frames (a subprocess of test_streaming).
+
+Usage: ``python memory_probe.py NUM_FRAMES`` prints the peak RSS in KiB. Frames come from a
+generator, so the only thing that could grow with N is what the engine keeps.
+"""
+
+import resource
+import sys
+
+import torch
+from model_helpers import tiny_model
+
+
+def frames(count: int, seed: int):
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(count):
+        yield torch.randint(0, 256, (3, 48, 64), generator=generator, dtype=torch.uint8)
+
+
+def main() -> None:
+    count = int(sys.argv[1])
+    torch.set_num_threads(1)
+    model = tiny_model()
+    emitted = sum(1 for _ in model.stream(frames(count, 1), frames(count, 2), iters=2, window=4, overlap=1))
+    if emitted != count:
+        raise SystemExit(f"emitted {emitted} frames of {count}")
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+
+
+if __name__ == "__main__":
+    main()
