@@ -56,6 +56,10 @@ class PrecomputedFlow(FlowBackend):
         for i in pairs:
             if not 0 <= i < num_frames - 1:
                 raise InputError(f"pair index {i} is outside [0, {num_frames - 1}) for {num_frames} frames")
+            if ids[i + 1] == ids[i]:  # schedule="official" may repeat the last frame: no motion
+                forward_flows.append(torch.zeros(2, height, width))
+                backward_flows.append(torch.zeros(2, height, width))
+                continue
             if ids[i + 1] != ids[i] + 1:
                 raise InputError(
                     f"frames {ids[i]} and {ids[i + 1]} are not consecutive in the video; "

@@ -4,7 +4,6 @@ cases of both denominators, input handling, aggregation and a few properties."""
 from __future__ import annotations
 
 import math
-import os
 import re
 from pathlib import Path
 
@@ -24,27 +23,6 @@ from bidastereo.metrics import (
     metric_name,
     sequence_metrics,
 )
-
-
-@pytest.fixture
-def reference_dir() -> Path:
-    """The authors' reference outputs; skipped when absent unless they are required."""
-    override = os.environ.get("BIDASTEREO_REFERENCE_DIR")
-    if override:
-        directory = Path(override)
-    else:
-        directory = Path(__file__).resolve().parents[2] / "shared" / "reference"
-    if not directory.is_dir():
-        if os.environ.get("BIDASTEREO_REQUIRE_REFERENCE") == "1":
-            pytest.fail(
-                f"reference directory {directory} is missing and "
-                "BIDASTEREO_REQUIRE_REFERENCE=1"
-            )
-        pytest.skip(
-            f"reference directory {directory} is missing; "
-            "set BIDASTEREO_REFERENCE_DIR to its location"
-        )
-    return directory
 
 
 @pytest.mark.golden

@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 import torch
 
+from model_helpers import tiny_model
+
 from bidastereo import InputError, ShapeError, StereoVideoModel
 from bidastereo.network import RAFT, BiDAStereoNet
 
 
 @pytest.fixture(scope="module")
 def random_model():
-    """Randomly initialised networks: enough for everything but numerics against the authors."""
-    torch.manual_seed(0)
-    return StereoVideoModel(BiDAStereoNet(), RAFT(), device="cpu")
+    """A narrow, randomly initialised model: the same computation, for behaviour, not numerics."""
+    return tiny_model()
 
 
 def clip(frames=3, height=40, width=48, seed=0):
@@ -54,6 +55,13 @@ def test_small_and_odd_frames_work_and_are_finite(random_model, size):
     left, right = clip(2, *size)
     disparity = random_model.predict(left, right, iters=2).disparity
     assert disparity.shape == (2, *size) and torch.isfinite(disparity).all()
+
+
+def test_full_size_network_on_tiny_frames_is_finite():
+    torch.manual_seed(0)
+    model = StereoVideoModel(BiDAStereoNet(), RAFT(), device="cpu")
+    left, right = clip(2, 5, 7)
+    assert torch.isfinite(model.predict(left, right, iters=2).disparity).all()
 
 
 def test_a_single_frame_works(random_model):
@@ -138,3 +146,43 @@ def test_progress_bar(random_model, capsys):
     left, right = clip(2)
     random_model.predict(left, right, iters=2, progress=True)
     assert "2/2" in capsys.readouterr().err
+
+
+def test_an_iterable_of_pairs_is_accepted(random_model):
+    left, right = clip(3)
+    reference = random_model.predict(left, right, iters=2).disparity
+    pairs = ((l.permute(1, 2, 0).numpy(), r.permute(1, 2, 0).numpy()) for l, r in zip(left, right))
+    assert torch.equal(random_model.predict(pairs, iters=2).disparity, reference)
+    assert [i for i, _ in random_model.stream(list(zip(left, right)), iters=2)] == [0, 1, 2]
+
+
+@pytest.mark.parametrize(
+    "pairs, message",
+    [
+        (torch.zeros(2, 3, 8, 8), "with right=None, left must be an iterable of \\(left, right\\) frame pairs"),
+        ([(torch.zeros(3, 8, 8),)], "item 0 of the frame pairs is a tuple, not a \\(left, right\\) pair"),
+        ([(torch.zeros(3, 8, 8), torch.zeros(3, 8, 9))], r"frame 0: left is \(8, 8\) but right is \(8, 9\)"),
+        ([(torch.zeros(3, 8, 8),) * 2, (torch.zeros(3, 9, 8),) * 2], r"frame 1 is \(9, 8\) \(H, W\) but earlier frames are \(8, 8\)"),
+        ([], "the videos have no frames"),
+    ],
+)
+def test_bad_pairs_get_one_clear_error(random_model, pairs, message):
+    with pytest.raises(InputError, match=message):
+        random_model.predict(pairs, iters=2)
+
+
+def test_stream_is_lazy_and_ordered(random_model):
+    left, right = clip(7)
+    read = []
+
+    def frames(video, name):
+        for index, frame in enumerate(video):
+            read.append((name, index))
+            yield frame
+
+    stream = random_model.stream(frames(left, "left"), frames(right, "right"), iters=2, window=3, overlap=1)
+    assert read == []  # nothing is read before the first output is asked for
+    first_index, first = next(stream)
+    assert first_index == 0 and first.shape == (40, 48)
+    assert len(read) < 2 * 7  # the first output came before the whole video was read
+    assert [i for i, _ in stream] == list(range(1, 7))

@@ -79,13 +79,11 @@ def test_streaming_computes_each_pair_and_each_frame_once():
 def test_official_windows_share_nothing():
     model = tiny_model()
     backend = CountingFlow(RAFTFlow(model.raft))
-    backend.compute = lambda frames, pairs, frame_ids=None: (
-        backend.pairs.extend(pairs) or backend.inner.compute(frames, pairs, frame_ids=frame_ids)
-    )
     left, right = random_clip(8)
     model.predict(left, right, iters=2, window=4, schedule="official", flow=backend)
     # windows [0,4) [2,6) [4,8) [6,8): 3 + 3 + 3 + 1 pairs, recomputed as the authors do
-    assert len(backend.pairs) == 10
+    assert len(backend.pairs) == 10 and backend.pairs.count((2, 3)) == 2
+    assert backend.inner.frames_encoded == 4 + 4 + 4 + 2
 
 
 def test_carried_state_changes_later_windows_only():

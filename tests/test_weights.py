@@ -14,7 +14,6 @@ import math
 import os
 import random
 import re
-import struct
 from collections.abc import Callable
 from pathlib import Path
 

@@ -91,17 +91,22 @@ def video_frames(video: VideoLike, side: str) -> Iterator[Tensor]:
         )
     size = None
     for index, frame in enumerate(video):
-        what = f"{side} frame {index}"
-        tensor = _as_tensor(frame, what)
-        if tensor.dim() != 3:
-            raise ShapeError(f"{what} has shape {tuple(tensor.shape)}; expected [3, H, W] or [H, W, 3]")
-        tensor = _checked(_channels_first(tensor, what, prefer_last=isinstance(frame, np.ndarray)), what)
+        tensor = checked_frame(frame, f"{side} frame {index}")
         if size is None:
             size = tensor.shape[-2:]
-            _check_size(size, what)
         elif tensor.shape[-2:] != size:
-            raise ShapeError(f"{what} is {tuple(tensor.shape[-2:])} (H, W) but earlier frames are {tuple(size)}")
+            raise ShapeError(f"{side} frame {index} is {tuple(tensor.shape[-2:])} (H, W) but earlier frames are {tuple(size)}")
         yield tensor
+
+
+def checked_frame(frame: FrameLike, what: str) -> Tensor:
+    """One frame ``[3, H, W]`` or ``[H, W, 3]`` -> checked float32 ``[3, H, W]``."""
+    tensor = _as_tensor(frame, what)
+    if tensor.dim() != 3:
+        raise ShapeError(f"{what} has shape {tuple(tensor.shape)}; expected [3, H, W] or [H, W, 3]")
+    tensor = _checked(_channels_first(tensor, what, prefer_last=isinstance(frame, np.ndarray)), what)
+    _check_size(tensor.shape[-2:], what)
+    return tensor
 
 
 def _check_size(size: torch.Size, what: str) -> None:
@@ -109,8 +114,15 @@ def _check_size(size: torch.Size, what: str) -> None:
         raise ShapeError(f"{what} has empty frames of size {tuple(size)} (H, W)")
 
 
-def stereo_pairs(left: VideoLike, right: VideoLike) -> Iterator[tuple[Tensor, Tensor]]:
-    """Yield ``(left, right)`` frame pairs, checking that both views agree in size and length."""
+def stereo_pairs(left: VideoLike, right: VideoLike | None) -> Iterator[tuple[Tensor, Tensor]]:
+    """Yield ``(left, right)`` frame pairs, checking that both views agree in size and length.
+
+    With ``right=None``, ``left`` is an iterable of ``(left, right)`` frame pairs (for example a
+    reader from :mod:`bidastereo.io`).
+    """
+    if right is None:
+        yield from _checked_pairs(left)
+        return
     left_frames, right_frames = video_frames(left, "left"), video_frames(right, "right")
     _check_lengths(left, right)
     count = 0
@@ -124,12 +136,36 @@ def stereo_pairs(left: VideoLike, right: VideoLike) -> Iterator[tuple[Tensor, Te
             if count == 0:
                 raise InputError("the videos have no frames")
             return
-        if left_frame.shape != right_frame.shape:
-            raise ShapeError(
-                f"frame {count}: left is {tuple(left_frame.shape[-2:])} but right is {tuple(right_frame.shape[-2:])} (H, W)"
-            )
+        _check_pair(left_frame, right_frame, count)
         yield left_frame, right_frame
         count += 1
+
+
+def _checked_pairs(pairs: Iterable[tuple[FrameLike, FrameLike]]) -> Iterator[tuple[Tensor, Tensor]]:
+    if isinstance(pairs, (Tensor, np.ndarray, str, bytes)) or not isinstance(pairs, Iterable):
+        raise InputError(
+            f"with right=None, left must be an iterable of (left, right) frame pairs, got {type(pairs).__name__}"
+        )
+    size = None
+    for index, pair in enumerate(pairs):
+        if not (isinstance(pair, tuple | list) and len(pair) == 2):
+            raise InputError(f"item {index} of the frame pairs is a {type(pair).__name__}, not a (left, right) pair")
+        left, right = checked_frame(pair[0], f"left frame {index}"), checked_frame(pair[1], f"right frame {index}")
+        _check_pair(left, right, index)
+        if size is None:
+            size = left.shape
+        elif left.shape != size:
+            raise ShapeError(f"frame {index} is {tuple(left.shape[-2:])} (H, W) but earlier frames are {tuple(size[-2:])}")
+        yield left, right
+    if size is None:
+        raise InputError("the videos have no frames")
+
+
+def _check_pair(left: Tensor, right: Tensor, index: int) -> None:
+    if left.shape != right.shape:
+        raise ShapeError(
+            f"frame {index}: left is {tuple(left.shape[-2:])} but right is {tuple(right.shape[-2:])} (H, W)"
+        )
 
 
 def _check_lengths(left: VideoLike, right: VideoLike) -> None:

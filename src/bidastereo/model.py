@@ -133,7 +133,7 @@ class StereoVideoModel:
     def stream(
         self,
         left: VideoLike,
-        right: VideoLike,
+        right: VideoLike | None = None,
         *,
         iters: int = 20,
         window: int = 20,
@@ -146,7 +146,9 @@ class StereoVideoModel:
         """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
 
         ``left``/``right``: tensors or arrays ``[T, 3, H, W]`` / ``[T, H, W, 3]``, or iterables of
-        ``[3, H, W]`` / ``[H, W, 3]`` frames (read lazily), uint8 or float RGB in ``[0, 255]``.
+        ``[3, H, W]`` / ``[H, W, 3]`` frames (read lazily), uint8 or float RGB in ``[0, 255]``;
+        or ``right=None`` and ``left`` an iterable of ``(left, right)`` pairs (a
+        :mod:`bidastereo.io` reader).
         Holds about one window of frames, so the input may be unbounded. Outputs lag the input
         by up to ``schedule.latency`` frames (bidirectional alignment needs future frames).
         Settings are checked before any frame is read; see :meth:`predict` for their meaning.
@@ -176,7 +178,7 @@ class StereoVideoModel:
     def predict(
         self,
         left: VideoLike,
-        right: VideoLike,
+        right: VideoLike | None = None,
         *,
         iters: int = 20,
         window: int = 20,

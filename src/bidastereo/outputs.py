@@ -151,8 +151,20 @@ class PredictionWriter:
             for subfolder, suffix in kinds:
                 found += sorted((self.folder / subfolder).glob(f"frame_*{suffix}"))
         else:
-            found += [path for index, name in enumerate(names) for path in self.frame_paths(index, name) if path.is_file()]
+            found += [
+                path
+                for index, name in enumerate(names)
+                for path in self.frame_paths(index, name)
+                if path.is_file()
+            ]
         return found
+
+    def is_complete(self, names: Sequence[str]) -> bool:
+        """Whether every file of every frame (and the video, if asked for) exists already."""
+        video_done = "mp4" not in self.options.visualisations or self.video_path.is_file()
+        return video_done and all(
+            path.is_file() for index, name in enumerate(names) for path in self.frame_paths(index, name)
+        )
 
     # ----------------------------------------------------------------------------- checks
     def check(self, names: Sequence[str] | None) -> None:
@@ -182,6 +194,8 @@ class PredictionWriter:
             recorded = json.loads(self.manifest_path.read_text(encoding="utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as error:
             raise InputError(f"cannot resume: '{self.manifest_path}' is not valid JSON ({error})") from None
+        if not isinstance(recorded, dict):
+            raise InputError(f"cannot resume: '{self.manifest_path}' does not hold the settings of a run")
         current = json.loads(json.dumps(self.settings))  # tuples become lists, as recorded
         differences = [
             f"{key}: {recorded.get(key)!r} then, {current.get(key)!r} now"
@@ -236,7 +250,11 @@ class PredictionWriter:
         if options.depth:
             depth = disparity_to_depth(disparity, options.focal, options.baseline)
             for format_name in options.depth_formats:
-                self._save(self.folder / "depth" / f"{name}{DISPARITY_SUFFIXES[format_name]}", _WRITERS[format_name], depth)
+                self._save(
+                    self.folder / "depth" / f"{name}{DISPARITY_SUFFIXES[format_name]}",
+                    _WRITERS[format_name],
+                    depth,
+                )
         if self.colorizer is not None:
             image = self.colorizer(disparity)
             if "png" in options.visualisations:
@@ -273,7 +291,9 @@ class PredictionWriter:
             if self.existing == "keep" and self.video_path.is_file():
                 self.files_kept += 1
             else:
-                self._video = VideoWriter(self.video_path, self.options.viz_fps, overwrite=self.existing == "overwrite")
+                self._video = VideoWriter(
+                    self.video_path, self.options.viz_fps, overwrite=self.existing == "overwrite"
+                )
 
     def __enter__(self) -> PredictionWriter:
         return self

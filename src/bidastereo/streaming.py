@@ -94,8 +94,7 @@ class _WindowRunner:
         if todo:
             first = todo[0]
             right = torch.stack([self.images[f][1] for f in frames[first:]]).to(self.device)
-            ids = list(frames[first:]) if self.options.share_between_windows else None
-            result = self.flow.compute(right, [p - first for p in todo], frame_ids=ids)
+            result = self.flow.compute(right, [p - first for p in todo], frame_ids=list(frames[first:]))
             forward, backward = check_flow_output(self.flow, result, len(todo), *right.shape[-2:], self.device)
             for offset, position in enumerate(todo):
                 self.flows[keys[position]] = (forward[offset : offset + 1], backward[offset : offset + 1])

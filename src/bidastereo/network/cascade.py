@@ -74,41 +74,47 @@ class BiDAStereoNet(nn.Module):
         ``initial_motion_state`` (``[bT, 48, h16, w16]``) replaces the learned initial state at
         1/16, for a caller that carries state between windows.
         """
-        scales = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames)
-        height, width = 4 * left_features.shape[-2], 4 * left_features.shape[-1]
-        rate = self.config.stereo.upsample_rate
-        predictions: list[Tensor] = []
-
-        def keep(upsampled: Tensor, factor: int) -> None:
-            if all_predictions:
-                full = upsampled if factor == 1 else factor * resize(upsampled, (height, width))
-                predictions.append(full[:, :1])
-
-        coarse, middle, fine = scales
+        coarse, middle, fine = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames)
+        full_size = (4 * left_features.shape[-2], 4 * left_features.shape[-1])
+        predictions: list[Tensor] | None = [] if all_predictions else None
         disparity = torch.zeros_like(coarse.hidden[:, :2])
-        state = initial_motion_state
-        stages = ((coarse, iters // 2, 4), (middle, iters // 2, 2), (fine, iters, 1))
-        state_1_16 = None
-        for index, (scale, count, factor) in enumerate(stages):
-            if index > 0:  # carry disparity (at the finer grid's units) and motion state
-                size = scale.hidden.shape[-2:]
-                disparity = resize_flow(upsampled, size, size[0] / upsampled.shape[-2])
-                state = resize(state, size)
-            hidden = scale.hidden
-            for step in range(count):
-                window = self.config.stereo.correlation_windows[step % 2]
-                disparity = torch.stack((disparity[:, 0], torch.zeros_like(disparity[:, 1])), dim=1)
-                corr = scale.correlation(disparity, window)
-                hidden, mask, delta, state = self.update_block(
-                    hidden, scale.context, corr, disparity, state, scale.flow_forward, scale.flow_backward, frames
-                )
-                disparity = disparity + delta
-                if step == count - 1 or all_predictions:
-                    upsampled = convex_upsample(disparity, mask, rate)
-                    keep(upsampled, factor)
-            if index == 0:
-                state_1_16 = state
-        return CascadeOutput(upsampled[:, :1], tuple(predictions), state_1_16)
+        # 1/16: upsampled disparity u is at 1/4 resolution (x4 to full); 1/8: at 1/2 (x2); 1/4: full.
+        upsampled, state = self._run_scale(coarse, iters // 2, disparity, initial_motion_state, frames, predictions, full_size)
+        state_1_16 = state
+        for scale, count in ((middle, iters // 2), (fine, iters)):
+            size = scale.hidden.shape[-2:]
+            disparity = resize_flow(upsampled, size, size[0] / upsampled.shape[-2])
+            upsampled, state = self._run_scale(scale, count, disparity, resize(state, size), frames, predictions, full_size)
+        return CascadeOutput(upsampled[:, :1], tuple(predictions or ()), state_1_16)
+
+    def _run_scale(
+        self,
+        scale: Scale,
+        count: int,
+        disparity: Tensor,
+        state: Tensor | None,
+        frames: int,
+        predictions: list[Tensor] | None,
+        full_size: tuple[int, int],
+    ) -> tuple[Tensor, Tensor]:
+        """``count`` iterations at one scale -> (convex-upsampled disparity, motion state)."""
+        rate = self.config.stereo.upsample_rate
+        hidden = scale.hidden
+        for step in range(count):
+            window = self.config.stereo.correlation_windows[step % 2]  # 1x9 on even, 3x3 on odd steps
+            disparity = torch.stack((disparity[:, 0], torch.zeros_like(disparity[:, 1])), dim=1)  # search along x
+            corr = scale.correlation(disparity, window)
+            hidden, mask, delta, state = self.update_block(
+                hidden, scale.context, corr, disparity, state, scale.flow_forward, scale.flow_backward, frames
+            )
+            disparity = disparity + delta
+            if predictions is not None or step == count - 1:
+                upsampled = convex_upsample(disparity, mask, rate)
+            if predictions is not None:
+                factor = full_size[0] // upsampled.shape[-2]
+                full = upsampled if factor == 1 else factor * resize(upsampled, full_size)
+                predictions.append(full[:, :1])
+        return upsampled, state
 
     def build_scales(
         self, left: Tensor, right: Tensor, flow_forward: Tensor, flow_backward: Tensor, frames: int

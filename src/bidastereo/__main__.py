@@ -1,0 +1,8 @@
+"""``python -m bidastereo``: the same command line as the ``bidastereo`` script."""
+
+import sys
+
+from .cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())
