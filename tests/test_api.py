@@ -79,3 +79,22 @@ def test_the_readme_example_runs(reference_weights, tmp_path, monkeypatch):
     assert result.disparity.shape == (2, 24, 32) and torch.isfinite(result.disparity).all()
     assert torch.equal(namespace["disparity"], result.disparity[-1])
     assert (tmp_path / "cache" / "bidastereo_sf_dr.pth").is_file()
+
+
+def test_public_tensor_functions_carry_shape_annotations():
+    """jaxtyping annotations on the surface (the boundary checks them with clear errors)."""
+    import typing
+
+    from bidastereo import ops
+    from bidastereo.flow import FlowBackend
+    from bidastereo.network import BiDAStereoNet
+
+    functions = [
+        bidastereo.StereoVideoModel.predict, bidastereo.StereoVideoModel.stream, FlowBackend.compute,
+        BiDAStereoNet.encode, BiDAStereoNet.refine, ops.warp, ops.bilinear_sample, ops.local_correlation,
+        ops.convex_upsample, ops.resize_flow, ops.coordinate_grid, ops.Padding.pad, ops.Padding.crop,
+    ]
+    for function in functions:
+        hints = typing.get_type_hints(function)
+        assert any("jaxtyping" in repr(hint) or "height" in repr(hint) for hint in hints.values()), function.__qualname__
+    assert "height width" in repr(typing.get_type_hints(bidastereo.DisparityResult)["disparity"])

@@ -130,10 +130,8 @@ def fake_model(monkeypatch: pytest.MonkeyPatch) -> dict[str, object]:
     """A model whose stream yields ``state["value"]`` everywhere; records the frame sizes it is fed."""
     state: dict[str, object] = {"value": 10.0, "sizes": []}
 
-    def stream(
-        self: StereoVideoModel, left: Iterator[np.ndarray], right: Iterator[np.ndarray], **settings: object
-    ):
-        for index, (left_frame, _) in enumerate(zip(left, right)):
+    def stream(self: StereoVideoModel, pairs: Iterator[tuple[np.ndarray, np.ndarray]], **settings: object):
+        for index, (left_frame, _) in enumerate(pairs):
             state["sizes"].append(left_frame.shape[:2])
             yield index, torch.full(left_frame.shape[:2], float(state["value"]))
 

@@ -13,7 +13,6 @@ Ctrl-C exits with 130. Diagnostics go through :mod:`logging` (``-v``), results t
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import logging
 import math
@@ -124,10 +123,8 @@ def predict(arguments: argparse.Namespace) -> int:
 
     model = StereoVideoModel.from_pretrained(checkpoint, flow=arguments.flow, device=device, progress=True)
     left_images: dict[int, np.ndarray] = {}
-    left, right = split_views(network_inputs(reader, arguments.resize, options.ply_frames, left_images))
     frames = model.stream(
-        left,
-        right,
+        network_inputs(reader, arguments.resize, options.ply_frames, left_images),
         iters=arguments.iters,
         window=arguments.window,
         overlap=arguments.overlap,
@@ -252,14 +249,6 @@ def network_inputs(
         yield resize_frame(left, size), resize_frame(right, size)
 
 
-def split_views(
-    pairs: Iterator[tuple[np.ndarray, np.ndarray]],
-) -> tuple[Iterator[np.ndarray], Iterator[np.ndarray]]:
-    """Left and right frame iterators over one pass of ``pairs`` (the model reads them in step)."""
-    left_pairs, right_pairs = itertools.tee(pairs)
-    return (left for left, _ in left_pairs), (right for _, right in right_pairs)
-
-
 def to_input_size(disparity: Tensor, size: FrameSize) -> Tensor:
     """Disparity computed at another size, at ``size``: bilinear, values times the width ratio."""
     height, width = disparity.shape
@@ -300,7 +289,8 @@ def evaluate(arguments: argparse.Namespace) -> int:
     ]
     frames = sum(count for _, count, _ in rows)
     overall = aggregate_metrics([metrics for _, _, metrics in rows], weights=[count for _, count, _ in rows])
-    print(metrics_table(rows + [("all (frame-weighted)", frames, overall)] if len(rows) > 1 else rows))
+    total_row = [("all (frame-weighted)", frames, overall)] if len(rows) > 1 else []
+    print(metrics_table(rows + total_row))
     if arguments.json is not None:
         report = {
             "pred": str(arguments.pred),

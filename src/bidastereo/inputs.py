@@ -8,22 +8,19 @@ any iterable of frames ``[3, H, W]`` / ``[H, W, 3]``; uint8 or floating point, R
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
-from typing import Union
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from .errors import InputError, ShapeError
+from .typing import Frame, FramePairs, Image, Video
 
-#: A frame: ``[3, H, W]`` or ``[H, W, 3]``; a video: ``[T, 3, H, W]`` or ``[T, H, W, 3]``.
-FrameLike = Union[Tensor, np.ndarray]
-VideoLike = Union[Tensor, np.ndarray, Iterable[FrameLike]]
 
 _FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
-def _as_tensor(x: FrameLike, what: str) -> Tensor:
+def _as_tensor(x: Frame, what: str) -> Tensor:
     if isinstance(x, np.ndarray):
         if x.dtype != np.uint8 and not np.issubdtype(x.dtype, np.floating):
             raise InputError(f"{what} has dtype {x.dtype}; expected uint8 or floating point RGB in [0, 255]")
@@ -64,7 +61,7 @@ def _checked(x: Tensor, what: str) -> Tensor:
     return x
 
 
-def video_frames(video: VideoLike, side: str) -> Iterator[Tensor]:
+def video_frames(video: Video, side: str) -> Iterator[Image]:
     """Yield the frames of one view as checked float32 ``[3, H, W]`` tensors.
 
     A whole tensor or array is checked at once (so errors come before any work); the frames
@@ -99,7 +96,7 @@ def video_frames(video: VideoLike, side: str) -> Iterator[Tensor]:
         yield tensor
 
 
-def checked_frame(frame: FrameLike, what: str) -> Tensor:
+def checked_frame(frame: Frame, what: str) -> Image:
     """One frame ``[3, H, W]`` or ``[H, W, 3]`` -> checked float32 ``[3, H, W]``."""
     tensor = _as_tensor(frame, what)
     if tensor.dim() != 3:
@@ -114,7 +111,7 @@ def _check_size(size: torch.Size, what: str) -> None:
         raise ShapeError(f"{what} has empty frames of size {tuple(size)} (H, W)")
 
 
-def stereo_pairs(left: VideoLike, right: VideoLike | None) -> Iterator[tuple[Tensor, Tensor]]:
+def stereo_pairs(left: Video | FramePairs, right: Video | None) -> Iterator[tuple[Image, Image]]:
     """Yield ``(left, right)`` frame pairs, checking that both views agree in size and length.
 
     With ``right=None``, ``left`` is an iterable of ``(left, right)`` frame pairs (for example a
@@ -141,7 +138,7 @@ def stereo_pairs(left: VideoLike, right: VideoLike | None) -> Iterator[tuple[Ten
         count += 1
 
 
-def _checked_pairs(pairs: Iterable[tuple[FrameLike, FrameLike]]) -> Iterator[tuple[Tensor, Tensor]]:
+def _checked_pairs(pairs: FramePairs) -> Iterator[tuple[Image, Image]]:
     if isinstance(pairs, (Tensor, np.ndarray, str, bytes)) or not isinstance(pairs, Iterable):
         raise InputError(
             f"with right=None, left must be an iterable of (left, right) frame pairs, got {type(pairs).__name__}"
@@ -168,7 +165,7 @@ def _check_pair(left: Tensor, right: Tensor, index: int) -> None:
         )
 
 
-def _check_lengths(left: VideoLike, right: VideoLike) -> None:
+def _check_lengths(left: Video, right: Video) -> None:
     """Compare lengths up front when both are known (arrays, lists), so no work is wasted."""
     if isinstance(left, (str, bytes)) or isinstance(right, (str, bytes)):
         return  # not a video at all: video_frames says so
@@ -180,7 +177,7 @@ def _check_lengths(left: VideoLike, right: VideoLike) -> None:
         raise InputError(f"left has {left_length} frames, right has {right_length}")
 
 
-def known_length(video: VideoLike) -> int | None:
+def known_length(video: Video) -> int | None:
     """The number of frames when the container knows it, else None."""
     try:
         return len(video)  # type: ignore[arg-type]

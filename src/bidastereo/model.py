@@ -22,11 +22,12 @@ from .config import BiDAStereoConfig
 from .errors import InputError
 from .flow import FlowBackend, create_flow_backend
 from .hub import resolve_checkpoint
-from .inputs import VideoLike, known_length, stereo_pairs
+from .inputs import known_length, stereo_pairs
 from .network import RAFT, BiDAStereoNet
 from .ops import Padding
 from .schedule import Schedule, make_schedule
 from .streaming import WindowOptions, run_schedule
+from .typing import Disparity, DisparityVideo, FramePairs, Video
 from .weights import load_into, read_checkpoint
 
 logger = logging.getLogger(__name__)
@@ -38,7 +39,7 @@ ProgressCallback = Callable[[int, "int | None"], None]
 class DisparityResult:
     """What :meth:`StereoVideoModel.predict` returns."""
 
-    disparity: Tensor  # [T, H, W] float32 CPU, positive disparities in pixels of the input frames
+    disparity: DisparityVideo  # float32 CPU, positive disparities in pixels of the input frames
     settings: Mapping[str, object]  # iters, window, overlap, carry_state, schedule, flow, device
     elapsed_seconds: float
     num_frames: int = field(init=False)
@@ -132,8 +133,8 @@ class StereoVideoModel:
     # ----------------------------------------------------------------------------- inference
     def stream(
         self,
-        left: VideoLike,
-        right: VideoLike | None = None,
+        left: Video | FramePairs,
+        right: Video | None = None,
         *,
         iters: int = 20,
         window: int = 20,
@@ -142,7 +143,7 @@ class StereoVideoModel:
         schedule: str = "stream",
         flow: str | FlowBackend | None = None,
         progress: bool | ProgressCallback | None = None,
-    ) -> Iterator[tuple[int, Tensor]]:
+    ) -> Iterator[tuple[int, Disparity]]:
         """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
 
         ``left``/``right``: tensors or arrays ``[T, 3, H, W]`` / ``[T, H, W, 3]``, or iterables of
@@ -156,7 +157,15 @@ class StereoVideoModel:
         plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow)
         return self._stream(left, right, plan, options, backend, progress)
 
-    def _stream(self, left, right, plan, options, backend, progress) -> Iterator[tuple[int, Tensor]]:
+    def _stream(
+        self,
+        left: Video | FramePairs,
+        right: Video | None,
+        plan: Schedule,
+        options: WindowOptions,
+        backend: FlowBackend,
+        progress: bool | ProgressCallback | None,
+    ) -> Iterator[tuple[int, Disparity]]:
         pairs = stereo_pairs(left, right)
         total = known_length(left)
         report = _progress_reporter(progress, total)
@@ -177,8 +186,8 @@ class StereoVideoModel:
 
     def predict(
         self,
-        left: VideoLike,
-        right: VideoLike | None = None,
+        left: Video | FramePairs,
+        right: Video | None = None,
         *,
         iters: int = 20,
         window: int = 20,
@@ -215,7 +224,15 @@ class StereoVideoModel:
         }
         return DisparityResult(torch.stack(frames), settings, elapsed)
 
-    def _settings(self, iters, window, overlap, carry_state, schedule, flow) -> tuple[Schedule, WindowOptions, FlowBackend]:
+    def _settings(
+        self,
+        iters: int,
+        window: int,
+        overlap: int | None,
+        carry_state: bool | None,
+        schedule: str,
+        flow: str | FlowBackend | None,
+    ) -> tuple[Schedule, WindowOptions, FlowBackend]:
         """Validate every option before any work; one clear error for the first bad one."""
         if isinstance(iters, bool) or not isinstance(iters, int) or iters < 2 or iters % 2:
             raise InputError(f"iters must be an even integer >= 2 (half of it runs at 1/16 and 1/8), got {iters!r}")

@@ -13,10 +13,13 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from jaxtyping import Float, Shaped
 from torch import Tensor
 
 
-def coordinate_grid(height: int, width: int, *, device: torch.device | None = None, dtype=torch.float32) -> Tensor:
+def coordinate_grid(
+    height: int, width: int, *, device: torch.device | None = None, dtype: torch.dtype = torch.float32
+) -> Float[Tensor, "2 height width"]:
     """Pixel coordinates ``[2, H, W]``: channel 0 is x (column), channel 1 is y (row)."""
     ys, xs = torch.meshgrid(
         torch.arange(height, device=device, dtype=dtype),
@@ -26,7 +29,9 @@ def coordinate_grid(height: int, width: int, *, device: torch.device | None = No
     return torch.stack((xs, ys))
 
 
-def bilinear_sample(image: Tensor, coords: Tensor) -> Tensor:
+def bilinear_sample(
+    image: Float[Tensor, "batch channels height width"], coords: Float[Tensor, "batch out_height out_width 2"]
+) -> Float[Tensor, "batch channels out_height out_width"]:
     """Sample ``image [N, C, H, W]`` at pixel coordinates ``coords [N, H', W', 2]`` -> ``[N, C, H', W']``.
 
     Convention: coords are ``(x, y)`` absolute pixel positions; bilinear, zeros outside,
@@ -39,7 +44,9 @@ def bilinear_sample(image: Tensor, coords: Tensor) -> Tensor:
     return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
-def warp(image: Tensor, flow: Tensor) -> Tensor:
+def warp(
+    image: Float[Tensor, "batch channels height width"], flow: Float[Tensor, "batch 2 height width"]
+) -> Float[Tensor, "batch channels height width"]:
     """Backward-warp ``image [N, C, H, W]`` by ``flow [N, 2, H, W]``: ``out(p) = image(p + flow(p))``.
 
     Convention: the output at pixel ``p`` is read from ``p + flow(p)`` of the input, so a flow of
@@ -51,7 +58,11 @@ def warp(image: Tensor, flow: Tensor) -> Tensor:
     return bilinear_sample(image, (grid + flow).permute(0, 2, 3, 1))
 
 
-def local_correlation(left: Tensor, right: Tensor, window: tuple[int, int]) -> Tensor:
+def local_correlation(
+    left: Float[Tensor, "batch channels height width"],
+    right: Float[Tensor, "batch channels height width"],
+    window: tuple[int, int],
+) -> Float[Tensor, "batch offsets height width"]:
     """Channel-mean correlation of ``left`` with ``right`` shifted over a ``window = (h, w)``.
 
     Returns ``[N, h * w, H, W]``; channel ``i * w + j`` is ``mean_c left(p) * right(p + (j - w//2, i - h//2))``
@@ -70,7 +81,9 @@ def local_correlation(left: Tensor, right: Tensor, window: tuple[int, int]) -> T
     return torch.cat(channels, dim=1)
 
 
-def convex_upsample(flow: Tensor, mask: Tensor, rate: int) -> Tensor:
+def convex_upsample(
+    flow: Float[Tensor, "batch 2 height width"], mask: Float[Tensor, "batch weights height width"], rate: int
+) -> Float[Tensor, "batch 2 rate_height rate_width"]:
     """Upsample ``flow [N, 2, h, w]`` by ``rate`` as a convex combination of 3x3 neighbours.
 
     ``mask [N, 9 * rate * rate, h, w]``: channel ``k * rate**2 + i * rate + j`` weights neighbour
@@ -85,12 +98,14 @@ def convex_upsample(flow: Tensor, mask: Tensor, rate: int) -> Tensor:
     return upsampled.permute(0, 1, 4, 2, 5, 3).reshape(batch, 2, rate * height, rate * width)
 
 
-def resize(x: Tensor, size: tuple[int, int]) -> Tensor:
+def resize(x: Float[Tensor, "batch channels height width"], size: tuple[int, int]) -> Float[Tensor, "batch channels new_height new_width"]:
     """Bilinear resize with ``align_corners=True`` (the spec's ``interp``)."""
     return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
 
 
-def resize_flow(flow: Tensor, size: tuple[int, int], scale: float) -> Tensor:
+def resize_flow(
+    flow: Float[Tensor, "batch 2 height width"], size: tuple[int, int], scale: float
+) -> Float[Tensor, "batch 2 new_height new_width"]:
     """Resize a flow field to ``size`` and multiply its values by ``scale`` (the grid's size ratio)."""
     return scale * resize(flow, size)
 
@@ -121,7 +136,7 @@ class Padding:
     def padded_size(self, height: int, width: int) -> tuple[int, int]:
         return height + self.top + self.bottom, width + self.left + self.right
 
-    def pad(self, x: Tensor) -> Tensor:
+    def pad(self, x: Shaped[Tensor, "*leading height width"]) -> Shaped[Tensor, "*leading padded_height padded_width"]:
         """Pad the last two dimensions of ``x`` (any leading dims) by replicating the border."""
         if self.top == self.bottom == self.left == self.right == 0:
             return x
@@ -130,7 +145,7 @@ class Padding:
         padded = F.pad(flat, (self.left, self.right, self.top, self.bottom), mode="replicate")
         return padded.reshape(*lead, *padded.shape[-2:])
 
-    def crop(self, x: Tensor) -> Tensor:
+    def crop(self, x: Shaped[Tensor, "*leading padded_height padded_width"]) -> Shaped[Tensor, "*leading height width"]:
         """Remove the padding from the last two dimensions of ``x``."""
         height, width = x.shape[-2:]
         return x[..., self.top : height - self.bottom, self.left : width - self.right]

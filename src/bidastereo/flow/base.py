@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from ..errors import FlowBackendError
+from ..typing import Images, PairFlows
 
 
 class FlowBackend(abc.ABC):
@@ -40,8 +41,8 @@ class FlowBackend(abc.ABC):
 
     @abc.abstractmethod
     def compute(
-        self, frames: Tensor, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
-    ) -> tuple[Tensor, Tensor]:
+        self, frames: Images, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
+    ) -> tuple[PairFlows, PairFlows]:
         """Return ``(forward, backward)`` flows of the requested consecutive pairs."""
 
     def reset(self) -> None:
@@ -84,7 +85,7 @@ def create_flow_backend(name: str, **options) -> FlowBackend:
 
 def check_flow_output(
     backend: FlowBackend, result: object, num_pairs: int, height: int, width: int, device: torch.device
-) -> tuple[Tensor, Tensor]:
+) -> tuple[PairFlows, PairFlows]:
     """Verify what ``backend.compute`` returned against the contract; name the backend if not.
 
     ``height`` and ``width`` are the padded frame size; the flows must be at a quarter of it.

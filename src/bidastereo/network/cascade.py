@@ -10,10 +10,12 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from jaxtyping import Float
 from torch import Tensor, nn
 
 from ..config import BiDAStereoConfig
 from ..ops import convex_upsample, resize, resize_flow
+from ..typing import Features
 from .alignment import TripleFrameCorrelation, align_neighbours
 from .encoder import ResidualEncoder
 from .update import MotionPropagationUpdate
@@ -49,7 +51,7 @@ class BiDAStereoNet(nn.Module):
         self.fnet = ResidualEncoder(stereo.encoder, "instance", last_stride=1, shortcut_always=True)
         self.update_block = MotionPropagationUpdate(stereo)
 
-    def encode(self, images: Tensor) -> Tensor:
+    def encode(self, images: Float[Tensor, "batch 3 height width"]) -> Features:
         """RGB frames in ``[0, 255]`` ``[N, 3, H, W]`` -> features ``[N, 256, H/4, W/4]``, frame by frame."""
         return self.fnet(2 * (images / 255.0) - 1.0)
 
@@ -58,14 +60,14 @@ class BiDAStereoNet(nn.Module):
 
     def refine(
         self,
-        left_features: Tensor,
-        right_features: Tensor,
-        flow_forward: Tensor,
-        flow_backward: Tensor,
+        left_features: Features,
+        right_features: Features,
+        flow_forward: Float[Tensor, "batch_pairs 2 height width"],
+        flow_backward: Float[Tensor, "batch_pairs 2 height width"],
         frames: int,
         iters: int,
         *,
-        initial_motion_state: Tensor | None = None,
+        initial_motion_state: Float[Tensor, "batch_frames state height_16 width_16"] | None = None,
         all_predictions: bool = False,
     ) -> CascadeOutput:
         """The cascade 1/16 -> 1/8 -> 1/4 with ``iters // 2``, ``iters // 2`` and ``iters`` iterations.
@@ -128,17 +130,19 @@ class BiDAStereoNet(nn.Module):
         h4, w4 = left.shape[-2:]
         scales = []
         for pool in (4, 2, 1):
-            def down(x: Tensor) -> Tensor:
-                return x if pool == 1 else F.avg_pool2d(x, pool, stride=pool)
-
             size = (h4 // pool, w4 // pool)
             scales.append(
                 Scale(
-                    TripleFrameCorrelation(down(left), tuple(down(x) for x in bank)),
-                    down(hidden),
-                    down(context),
+                    TripleFrameCorrelation(_pool(left, pool), tuple(_pool(x, pool) for x in bank)),
+                    _pool(hidden, pool),
+                    _pool(context, pool),
                     flow_forward if pool == 1 else resize_flow(flow_forward, size, 1 / pool),
                     flow_backward if pool == 1 else resize_flow(flow_backward, size, 1 / pool),
                 )
             )
         return tuple(scales)
+
+
+def _pool(x: Tensor, factor: int) -> Tensor:
+    """Average pooling by ``factor`` (spec 3: 1/8 and 1/16 tensors are pooled from 1/4 ones)."""
+    return x if factor == 1 else F.avg_pool2d(x, factor, stride=factor)
