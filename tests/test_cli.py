@@ -421,6 +421,7 @@ def test_killed_run_leaves_complete_files_and_resume_equals_uninterrupted_run(
     assert all(path.read_bytes() == content for path, content in kept.items())
     files = [path.relative_to(out) for path in visible_files(out)]
     assert len(files) == 3 * FRAMES + 1  # npy, png16, viz per frame; predict.json
+    assert not [path for path in out.rglob(".*") if path.is_file()]  # the killed run's temporaries are gone
     for relative in files:
         if relative.suffix != ".json":
             np.testing.assert_array_equal(

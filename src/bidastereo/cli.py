@@ -133,8 +133,7 @@ def predict(arguments: argparse.Namespace) -> int:
     start, count = time.perf_counter(), 0
     with writer, tqdm(total=reader.frame_count, unit="frame", desc="disparity", disable=None) as bar:
         for index, disparity in frames:
-            name = names[index] if names is not None else f"frame_{index:06d}"
-            writer.write(index, name, to_input_size(disparity, input_size).numpy(), left_images.pop(index, None))
+            writer.write(index, reader.frame_name(index), to_input_size(disparity, input_size).numpy(), left_images.pop(index, None))
             count += 1
             bar.update()
     check_point_cloud_frames(options.ply_frames, count)

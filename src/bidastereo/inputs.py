@@ -178,8 +178,9 @@ def _check_lengths(left: Video, right: Video) -> None:
 
 
 def known_length(video: Video) -> int | None:
-    """The number of frames when the container knows it, else None."""
+    """The number of frames when the container knows it (``len``, or a reader's ``frame_count``)."""
     try:
         return len(video)  # type: ignore[arg-type]
     except TypeError:
-        return None
+        count = getattr(video, "frame_count", None)
+        return count if isinstance(count, int) else None

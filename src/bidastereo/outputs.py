@@ -44,6 +44,7 @@ from .io import (
     write_png16_disparity,
     write_rgb_png,
 )
+from .io.atomic import remove_stale_temporaries
 
 logger = logging.getLogger(__name__)
 
@@ -284,6 +285,10 @@ class PredictionWriter:
         for subfolder in sorted(subfolders):
             (self.folder / subfolder).mkdir(parents=True, exist_ok=True)
         self.folder.mkdir(parents=True, exist_ok=True)
+        if self.existing != "refuse":  # files a killed earlier run was writing
+            for folder in [self.folder, *(self.folder / name for name in subfolders)]:
+                for path in remove_stale_temporaries(folder):
+                    logger.info("removed %s, left by an interrupted run", path)
         if not (self.existing == "keep" and self.manifest_path.is_file()):
             with AtomicFile(self.manifest_path, overwrite=self.existing == "overwrite") as output:
                 output.temporary_path.write_text(json.dumps(self.settings, indent=2) + "\n", encoding="utf-8")

@@ -101,3 +101,14 @@ def test_file_created_meanwhile_is_not_overwritten(tmp_path: Path) -> None:
             path.write_bytes(b"someone else's")
     assert path.read_bytes() == b"someone else's"
     assert [entry.name for entry in tmp_path.iterdir()] == ["result.bin"]
+
+
+def test_remove_stale_temporaries_deletes_only_atomic_file_leftovers(tmp_path):
+    from bidastereo.io import AtomicFile, remove_stale_temporaries
+
+    leftover = AtomicFile(tmp_path / "frame.npy").temporary_path  # as if the process had been killed
+    keep = [tmp_path / ".hidden", tmp_path / ".frame.notatmp.tmp.npy", tmp_path / "frame.npy.tmp"]
+    for path in keep:
+        path.write_bytes(b"x")
+    assert remove_stale_temporaries(tmp_path) == [leftover]
+    assert not leftover.exists() and all(path.exists() for path in keep)

@@ -55,7 +55,7 @@ def test_two_videos_are_read_in_step(tmp_path: Path) -> None:
     right_path = write_video(tmp_path / "right.mp4", right_frames(5))
     reader = StereoVideoFiles(left_path, right_path)
     assert reader.frame_count == 5
-    assert reader.frame_name(3) == "000003"
+    assert reader.frame_name(3) == "frame_000003"
     pairs = list(reader)
     assert len(pairs) == 5
     for index, (left, right) in enumerate(pairs):

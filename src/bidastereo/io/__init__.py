@@ -8,7 +8,7 @@ Conventions shared by the whole subpackage (see ``docs/io.md``):
   unless ``overwrite=True``.
 """
 
-from .atomic import AtomicFile
+from .atomic import AtomicFile, remove_stale_temporaries
 from .colour import DisparityColorizer, colorize_disparity
 from .depth import disparity_to_depth
 from .frames import (
@@ -30,6 +30,7 @@ from .video_writer import VideoWriter
 __all__ = [
     "PNG16_MAX_DISPARITY",
     "AtomicFile",
+    "remove_stale_temporaries",
     "DisparityColorizer",
     "PointCloud",
     "SideBySideVideo",

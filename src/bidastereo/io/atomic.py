@@ -9,6 +9,7 @@ sees a partial output and an existing file is never half overwritten.
 from __future__ import annotations
 
 import os
+import re
 import secrets
 from pathlib import Path
 from types import TracebackType
@@ -17,6 +18,10 @@ from ..errors import InputError, OutputExistsError
 
 #: ``str`` or any :class:`os.PathLike` naming a file.
 PathLike = str | os.PathLike[str]
+
+
+#: What :meth:`AtomicFile._create_temporary_file` names its files.
+_TEMPORARY_NAME = re.compile(r"\..+\.[0-9a-f]{12}\.tmp(\.[^.]+)?")
 
 
 def check_output_path(path: Path, *, overwrite: bool) -> None:
@@ -95,6 +100,20 @@ class AtomicFile:
             self.commit()
         else:
             self.discard()
+
+
+def remove_stale_temporaries(folder: PathLike) -> list[Path]:
+    """Delete the temporary files that :class:`AtomicFile` left in ``folder`` when a process was killed.
+
+    Only names of its own pattern (``.STEM.<12 hex digits>.tmp.EXT``) are touched; returns them.
+    Call it only when no other process is writing into ``folder``.
+    """
+    removed = []
+    for path in Path(folder).glob(".*.tmp*"):
+        if _TEMPORARY_NAME.fullmatch(path.name) and path.is_file():
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
 
 
 def write_bytes_atomically(path: PathLike, data: bytes, *, overwrite: bool = False) -> Path:

@@ -65,8 +65,8 @@ class StereoReader(abc.ABC):
         """The number of frame pairs, or ``None`` where it is not known before reading."""
 
     def frame_name(self, index: int) -> str:
-        """A name for output files of frame ``index``: six zero-padded digits by default."""
-        return f"{index:06d}"
+        """A name for output files of frame ``index``: ``frame_000007`` by default."""
+        return f"frame_{index:06d}"
 
     @abc.abstractmethod
     def __iter__(self) -> Iterator[StereoPair]:
