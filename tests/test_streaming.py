@@ -208,3 +208,16 @@ def test_peak_memory_does_not_grow_with_the_video_length():
 
     short, long = peak(20), peak(200)
     assert long <= 1.10 * short, f"peak RSS {long} KiB over 200 frames vs {short} KiB over 20"
+
+
+def test_one_model_streams_several_videos_at_once():
+    model = tiny_model()
+    first, second = random_clip(6, seed=1), random_clip(6, seed=2)
+    alone = [model.predict(*clip, iters=2, window=3, overlap=1).disparity for clip in (first, second)]
+    streams = [model.stream(*clip, iters=2, window=3, overlap=1) for clip in (first, second)]
+    outputs: list[list[torch.Tensor]] = [[], []]
+    for pair in zip(*streams):  # interleaved, frame by frame
+        for index, (_, disparity) in enumerate(pair):
+            outputs[index].append(disparity)
+    for interleaved, expected in zip(outputs, alone):
+        torch.testing.assert_close(torch.stack(interleaved), expected, atol=1e-5, rtol=0)

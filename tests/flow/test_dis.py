@@ -1,4 +1,4 @@
-"""Tests of the DIS flow backend: accuracy on exactly shifted textures, direction, contract, cache."""
+"""Tests of the DIS flow backend: accuracy on exactly shifted textures, direction, contract."""
 
 from __future__ import annotations
 
@@ -154,39 +154,12 @@ def test_small_frames_at_a_small_working_scale_are_accepted() -> None:
     check_flow_output(backend, backend.compute(frames, [0]), 1, 32, 32, frames.device)
 
 
-def test_cache_reuses_flows_by_frame_ids_until_reset() -> None:
+def test_no_state_is_kept_between_calls() -> None:
+    """The same frame ids with other pixels (another video) give that video's flow."""
     image = textured_image(seed=8)
-    moving = as_frames(image, shifted(image, 2.0, 0.0))
-    still = as_frames(image, image)
     backend = DISFlow()
-
-    _, first = backend.compute(moving, [0], frame_ids=[3, 4])
-    _, cached = backend.compute(still, [0], frame_ids=[3, 4])  # same ids: the cached flow comes back
-    torch.testing.assert_close(cached, first)
-
-    backend.reset()
-    _, recomputed = backend.compute(still, [0], frame_ids=[3, 4])
-    assert float(recomputed.abs().max()) < 0.05
-
-
-def test_cache_keeps_only_the_most_recent_pairs() -> None:
-    image = textured_image(seed=9)
-    moving = as_frames(image, shifted(image, 2.0, 0.0), shifted(image, 4.0, 0.0))
-    still = as_frames(image, image, image)
-    backend = DISFlow(cache_size=1)
-
-    _, first = backend.compute(moving, [0, 1], frame_ids=[0, 1, 2])  # pair (0, 1) is evicted
-    _, second = backend.compute(still, [0, 1], frame_ids=[0, 1, 2])
-
-    assert float(second[0].abs().max()) < 0.05
-    torch.testing.assert_close(second[1], first[1])
-
-
-def test_without_frame_ids_nothing_is_cached() -> None:
-    image = textured_image(seed=10)
-    backend = DISFlow()
-    backend.compute(as_frames(image, shifted(image, 2.0, 0.0)), [0])
-    _, backward = backend.compute(as_frames(image, image), [0])
+    backend.compute(as_frames(image, shifted(image, 2.0, 0.0)), [0], frame_ids=[3, 4])
+    _, backward = backend.compute(as_frames(image, image), [0], frame_ids=[3, 4])
     assert float(backward.abs().max()) < 0.05
 
 
@@ -198,7 +171,6 @@ def test_without_frame_ids_nothing_is_cached() -> None:
         {"working_scale": 1.5},
         {"finest_scale": -1},
         {"variational_refinement_iterations": -2},
-        {"cache_size": -1},
     ],
 )
 def test_invalid_options_are_refused(options: dict[str, object]) -> None:

@@ -87,3 +87,15 @@ def test_no_pairs_gives_empty_flows(raft, frames):
 def test_invalid_batch_size_is_rejected(raft):
     with pytest.raises(ValueError, match="pairs_per_batch must be at least 1"):
         RAFTFlow(raft, pairs_per_batch=0)
+
+
+def test_cached_encodings_are_not_reused_for_another_video(raft, frames):
+    """Two videos streamed through one backend share frame ids but not pixels."""
+    backend = RAFTFlow(raft)
+    other = frames.flip(-1).contiguous()
+    backend.compute(frames[:2], [0], frame_ids=[0, 1])
+    forward, backward = backend.compute(other[1:3], [0], frame_ids=[1, 2])
+    assert backend.frames_encoded == 4  # frame id 1 of the other video was encoded afresh
+    expected_forward, expected_backward = plain_flows(raft, other, [1])
+    assert_same(forward, expected_forward)
+    assert_same(backward, expected_backward)

@@ -32,8 +32,10 @@ class FlowBackend(abc.ABC):
     Return ``(forward, backward)``, each ``[len(pairs), 2, H // 4, W // 4]`` float32 on the
     frames' device, in the order of ``pairs``, following the module's convention.
 
-    ``frame_ids``, when given, are stable identifiers of the frames of ``frames`` (their index
-    in the video): a backend may cache per-frame work under them until :meth:`reset`.
+    ``frame_ids``, when given, are the frames' indices in their video. A backend may cache
+    per-frame work under them until :meth:`reset`, but one backend can serve several videos
+    streamed at the same time, so a cached entry must be checked against the frame itself
+    (:class:`~bidastereo.flow.RAFTFlow` compares pixels).
     """
 
     #: Name used in error messages (and in the registry, for built-in backends).

@@ -14,7 +14,6 @@ bilinear with ``align_corners=True``.
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from collections.abc import Sequence
 
 import cv2
@@ -39,9 +38,6 @@ MIN_WORKING_SIDE = 16
 #: ITU-R BT.601 luma weights of (R, G, B), as OpenCV's ``COLOR_RGB2GRAY`` uses.
 _LUMA_WEIGHTS = (0.299, 0.587, 0.114)
 
-# A cached pair: its key is (first frame id, second frame id, padded height, padded width).
-_PairKey = tuple[int, int, int, int]
-
 
 class DISFlow(FlowBackend):
     """Forward and backward flows of consecutive frames by OpenCV's DIS, on grey images.
@@ -56,10 +52,8 @@ class DISFlow(FlowBackend):
         variational_refinement_iterations: iterations of the variational refinement after
             each pyramid level (0 turns it off); ``None`` keeps the preset's (5, or 0 for
             "ultrafast").
-        cache_size: how many pairs' flows are kept, keyed by their ``frame_ids``, so that
-            overlapping chunks of one video compute each pair once; 0 disables the cache.
-            Each pair holds ``H * W`` bytes (two 1/4-resolution float32 flows). Grey images are
-            not cached: with the flows cached, a frame is converted about once anyway.
+
+    Nothing is cached: the model's streaming engine already computes each pair once.
     """
 
     name = "dis"
@@ -71,7 +65,6 @@ class DISFlow(FlowBackend):
         working_scale: float = 1.0,
         finest_scale: int | None = None,
         variational_refinement_iterations: int | None = None,
-        cache_size: int = 64,
     ) -> None:
         if preset not in PRESETS:
             raise InputError(
@@ -85,57 +78,24 @@ class DISFlow(FlowBackend):
             raise InputError(
                 f"variational_refinement_iterations must be 0 or more, got {variational_refinement_iterations}"
             )
-        if cache_size < 0:
-            raise InputError(f"cache_size must be 0 or more, got {cache_size}")
         self.preset = preset
         self.working_scale = working_scale
-        self.cache_size = cache_size
         self._estimator = cv2.DISOpticalFlow_create(PRESETS[preset])
         if finest_scale is not None:
             self._estimator.setFinestScale(finest_scale)
         if variational_refinement_iterations is not None:
             self._estimator.setVariationalRefinementIterations(variational_refinement_iterations)
-        self._cache: OrderedDict[_PairKey, tuple[Tensor, Tensor]] = OrderedDict()
 
     def compute(
         self, frames: Tensor, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
     ) -> tuple[Tensor, Tensor]:
         """Return ``(forward, backward)`` flows of the pairs ``(i, i + 1)`` for ``i`` in ``pairs``."""
         _, height, width = _check_inputs(frames, pairs, frame_ids)
-        keys: list[_PairKey | None] = [
-            (int(frame_ids[i]), int(frame_ids[i + 1]), height, width) if frame_ids is not None else None
-            for i in pairs
-        ]
-        missing = [i for i, key in zip(pairs, keys) if key is None or key not in self._cache]
-        computed = dict(zip(missing, self._compute_pairs(frames, missing)))
-
-        results: list[tuple[Tensor, Tensor]] = []
-        for i, key in zip(pairs, keys):
-            if i in computed:
-                results.append(computed[i])
-            else:
-                self._cache.move_to_end(key)
-                results.append(self._cache[key])
-        if self.cache_size > 0:  # after the look-ups, so that no pair asked for now is evicted first
-            for i, key in zip(pairs, keys):
-                if key is not None and i in computed:
-                    self._remember(key, computed[i])
-
+        results = self._compute_pairs(frames, pairs)
         empty = torch.empty(0, 2, height // 4, width // 4, dtype=torch.float32)
         forward = torch.stack([flows[0] for flows in results]) if results else empty
         backward = torch.stack([flows[1] for flows in results]) if results else empty
         return forward.to(frames.device), backward.to(frames.device)
-
-    def reset(self) -> None:
-        """Forget the cached flows (a new video starts)."""
-        self._cache.clear()
-
-    def _remember(self, key: _PairKey, pair_flows: tuple[Tensor, Tensor]) -> None:
-        """Cache one pair's flows, dropping the least recently used pair beyond ``cache_size``."""
-        self._cache[key] = pair_flows
-        self._cache.move_to_end(key)
-        while len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
 
     def _compute_pairs(self, frames: Tensor, pairs: Sequence[int]) -> list[tuple[Tensor, Tensor]]:
         """Run DIS both ways on each pair; return CPU ``([2, H/4, W/4], [2, H/4, W/4])`` per pair."""
@@ -155,8 +115,7 @@ class DISFlow(FlowBackend):
         # Working pixels -> full-resolution pixels -> 1/4-resolution pixels (spec section 1).
         units = torch.tensor([width / working_width, height / working_height], dtype=torch.float32)
         quarter_flows = resize_flow(working_flows * units.view(1, 2, 1, 1), (height // 4, width // 4), 0.25)
-        # Cloned so that each cached pair holds only its own memory, not the whole batch's.
-        return [(quarter_flows[2 * k].clone(), quarter_flows[2 * k + 1].clone()) for k in range(len(pairs))]
+        return [(quarter_flows[2 * k], quarter_flows[2 * k + 1]) for k in range(len(pairs))]
 
 
 def _check_inputs(frames: Tensor, pairs: Sequence[int], frame_ids: Sequence[int] | None) -> tuple[int, int, int]:

@@ -23,7 +23,9 @@ class RAFTFlow(FlowBackend):
 
     ``pairs_per_batch`` bounds how many pairs are refined together (each pair is two flows):
     larger is faster on a GPU and costs memory ``~ pairs * (H W / 64)^2`` for the volumes.
-    ``cached_frames`` is how many frame encodings are kept between calls (by ``frame_ids``).
+    ``cached_frames`` is how many frame encodings are kept between calls, under their
+    ``frame_ids``; an entry is reused only for the same pixels, so one backend can serve several
+    interleaved videos.
     """
 
     name = "raft"
@@ -34,7 +36,7 @@ class RAFTFlow(FlowBackend):
         self.network = network.eval()
         self.pairs_per_batch = pairs_per_batch
         self.cached_frames = cached_frames
-        self._encodings: OrderedDict[int, EncodedFrames] = OrderedDict()
+        self._encodings: OrderedDict[int, tuple[Tensor, EncodedFrames]] = OrderedDict()  # id -> (image, encoding)
         #: Frames encoded so far (for tests and profiling: shows that caching works).
         self.frames_encoded = 0
 
@@ -76,10 +78,10 @@ class RAFTFlow(FlowBackend):
         missing = []
         for position in needed:
             cached = self._encodings.get(frame_ids[position]) if frame_ids is not None else None
-            if cached is None:
-                missing.append(position)
+            if cached is not None and torch.equal(cached[0], frames[position]):
+                found[position] = cached[1]
             else:
-                found[position] = cached
+                missing.append(position)
         for start in range(0, len(missing), 2 * self.pairs_per_batch):
             chunk = missing[start : start + 2 * self.pairs_per_batch]
             batch = self.network.encode(frames[chunk])
@@ -88,7 +90,7 @@ class RAFTFlow(FlowBackend):
                 found[position] = _select(batch, offset)
         if frame_ids is not None:
             for position in needed:
-                self._encodings[frame_ids[position]] = found[position]
+                self._encodings[frame_ids[position]] = (frames[position], found[position])
                 self._encodings.move_to_end(frame_ids[position])
             while len(self._encodings) > self.cached_frames:
                 self._encodings.popitem(last=False)
