@@ -186,3 +186,12 @@ def test_stream_is_lazy_and_ordered(random_model):
     assert first_index == 0 and first.shape == (40, 48)
     assert len(read) < 2 * 7  # the first output came before the whole video was read
     assert [i for i, _ in stream] == list(range(1, 7))
+
+
+def test_result_depth_is_focal_times_baseline_over_disparity(random_model):
+    left, right = clip(2)
+    result = random_model.predict(left, right, iters=2)
+    depth = result.depth(focal_px=500.0, baseline=0.1)
+    valid = result.disparity > 0
+    torch.testing.assert_close(depth[valid], 50.0 / result.disparity[valid])
+    assert (depth[~valid] == 0).all()

@@ -51,6 +51,12 @@ class DisparityResult:
     def frames_per_second(self) -> float:
         return self.num_frames / self.elapsed_seconds if self.elapsed_seconds > 0 else float("inf")
 
+    def depth(self, focal_px: float, baseline: float) -> DisparityVideo:
+        """Depth ``focal_px * baseline / disparity`` in the unit of ``baseline``; 0 where disparity is 0."""
+        from .io import disparity_to_depth
+
+        return disparity_to_depth(self.disparity, focal_px, baseline)
+
 
 def default_device() -> torch.device:
     """CUDA if available, else Apple's MPS, else the CPU."""
