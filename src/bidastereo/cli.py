@@ -263,8 +263,6 @@ def to_input_size(disparity: Tensor, size: FrameSize) -> Tensor:
 def convert_weights(arguments: argparse.Namespace) -> int:
     """``bidastereo convert-weights``: check a checkpoint and save it as ``.safetensors``."""
     destination = Path(arguments.destination)
-    if destination.suffix.lower() != ".safetensors":
-        raise InputError(f"the output '{destination}' must end in .safetensors (the format written)")
     convert_checkpoint(arguments.source, destination, overwrite=arguments.overwrite)
     print(f"wrote '{destination}'")
     return 0
