@@ -336,6 +336,34 @@ def test_existing_outputs_are_refused_and_left_untouched(
     np.testing.assert_array_equal(np.load(out / "disparity" / "img0.npy"), 20.0)
 
 
+def test_an_interrupted_overwrite_leaves_no_file_of_the_earlier_run(
+    fake_model: dict[str, object], clip: tuple[Path, Path], tmp_path: Path
+):
+    """Otherwise --resume would keep earlier values under the new settings."""
+    out = tmp_path / "out"
+    arguments = ["predict", *map(str, clip), "--checkpoint", __file__, "--out", str(out)]
+    assert cli.main([*arguments, "--format", "npy,png16"]) == 0
+    fake_model["value"] = 20.0
+
+    def interrupted(self, pairs, **settings):
+        for index, (left_frame, _) in enumerate(pairs):
+            if index == 1:
+                raise KeyboardInterrupt
+            yield index, torch.full(left_frame.shape[:2], 20.0)
+
+    original = StereoVideoModel.stream
+    StereoVideoModel.stream = interrupted
+    try:
+        assert cli.main([*arguments, "--iters", "4", "--overwrite"]) == 130
+    finally:
+        StereoVideoModel.stream = original
+    assert sorted(path.name for path in (out / "disparity").iterdir()) == ["img0.npy"]  # no png16 of the old run
+    np.testing.assert_array_equal(np.load(out / "disparity" / "img0.npy"), 20.0)
+    assert cli.main([*arguments, "--iters", "4", "--resume"]) == 0
+    for path in sorted((out / "disparity").iterdir()):
+        np.testing.assert_array_equal(np.load(path), 20.0)
+
+
 def test_resume_refuses_other_settings(
     full_run: Path, clip: tuple[Path, Path], unbuildable_model: None, capsys: pytest.CaptureFixture[str]
 ):

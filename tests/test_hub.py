@@ -301,3 +301,11 @@ def test_resolve_anything_else_is_an_error(tmp_path: Path) -> None:
             resolve_checkpoint(bad, cache=tmp_path / "cache")
         for name in PRETRAINED:
             assert name in str(info.value)
+
+
+def test_a_mirror_url_without_scheme_is_a_download_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(URL_ENV, "mirror")
+    with pytest.raises(DownloadError, match=f"from mirror/{FILENAME}") as info:
+        download_checkpoint(NAME, cache=tmp_path / "cache", timeout=TIMEOUT)
+    assert str(tmp_path / "cache" / FILENAME) in str(info.value)
+    _assert_nothing_left(tmp_path / "cache")

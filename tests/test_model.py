@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_helpers import tiny_model
+from model_helpers import tiny_config, tiny_model
 
 from bidastereo import InputError, ShapeError, StereoVideoModel
 from bidastereo.network import RAFT, BiDAStereoNet
@@ -195,3 +195,25 @@ def test_result_depth_is_focal_times_baseline_over_disparity(random_model):
     valid = result.disparity > 0
     torch.testing.assert_close(depth[valid], 50.0 / result.disparity[valid])
     assert (depth[~valid] == 0).all()
+
+
+@pytest.mark.parametrize(
+    "device, message",
+    [
+        ("tpu", "unknown device 'tpu'"),
+        ("meta", "device 'meta' is not supported"),
+        pytest.param("cuda", "CUDA is not available", marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")),
+        pytest.param("mps", "MPS is not available", marks=pytest.mark.skipif(torch.backends.mps.is_available(), reason="MPS present")),
+    ],
+)
+def test_unavailable_devices_are_refused_clearly(device, message):
+    with pytest.raises(InputError, match=message):
+        StereoVideoModel(BiDAStereoNet(tiny_config()), RAFT(tiny_config().raft), device=device)
+
+
+@pytest.mark.parametrize("dtype", [">f4", np.longdouble, ">f8", np.float16])
+def test_any_float_numpy_dtype_is_accepted(random_model, dtype):
+    left, right = clip(2)
+    reference = random_model.predict(left, right, iters=2).disparity
+    as_numpy = [x.permute(0, 2, 3, 1).numpy().astype(dtype) for x in (left, right)]
+    torch.testing.assert_close(random_model.predict(*as_numpy, iters=2).disparity, reference, atol=1e-4, rtol=0)

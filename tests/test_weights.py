@@ -373,11 +373,6 @@ UNREADABLE_FILES: dict[str, tuple[str, Callable[[Path], None], str]] = {
         lambda path: (torch.save({"a": torch.zeros(1000)}, path), path.write_bytes(path.read_bytes()[:300])),
         NOT_SAFE_PYTORCH,
     ),
-    "safetensors_named_pth": (
-        "x.pth",
-        lambda path: save_file({"a": torch.zeros(3)}, str(path)),
-        NOT_SAFE_PYTORCH,
-    ),
     "list": ("x.pth", lambda path: torch.save([1, 2, 3], path), "holds a list, " + NOT_A_STATE_DICT),
     "tensor": ("x.pth", lambda path: torch.save(torch.zeros(3), path), "holds a Tensor, " + NOT_A_STATE_DICT),
     "non_tensor_values": (
@@ -530,3 +525,18 @@ def test_converted_file_is_always_readable(tmp_path: Path, reference_pth: Path) 
         assert not destination.exists()  # refusing a non-.safetensors name is fine too
     else:
         read_checkpoint(destination)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_weights_are_rejected_by_name(reference_state: dict[str, Tensor], bad: float) -> None:
+    state = dict(reference_state)
+    state["fnet.conv1.bias"] = state["fnet.conv1.bias"].clone()
+    state["fnet.conv1.bias"][3] = bad
+    with pytest.raises(CheckpointError, match="fnet.conv1.bias: holds NaN or infinite values"):
+        StereoVideoModel.from_state_dict(state, device="cpu")
+
+
+def test_a_safetensors_file_is_recognised_whatever_its_name(tmp_path: Path) -> None:
+    path = tmp_path / "x.pth"
+    save_file({"a": torch.arange(3.0)}, str(path))
+    assert torch.equal(read_checkpoint(path)["a"], torch.arange(3.0))

@@ -37,7 +37,7 @@ from .io import AtomicFile, StereoFrameFolders, StereoReader, open_stereo
 from .io.atomic import check_output_path
 from .io.images import FrameSize, resize_frame
 from .metrics import aggregate_metrics
-from .model import StereoVideoModel
+from .model import StereoVideoModel, resolve_device
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, ExistingPolicy, OutputOptions, PredictionWriter
 from .schedule import Schedule, make_schedule
 from .weights import convert_checkpoint
@@ -170,15 +170,7 @@ def output_options(arguments: argparse.Namespace) -> OutputOptions:
 
 def checked_device(name: str | None) -> torch.device | None:
     """``--device`` as a torch device (``None``: the model's default choice)."""
-    if name is None:
-        return None
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise InputError(f"unknown --device {name!r}; use cpu, cuda, cuda:1, mps, ...") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(f"--device {name!r}: CUDA is not available in this PyTorch installation")
-    return device
+    return None if name is None else resolve_device(name)
 
 
 def checked_checkpoint(value: str) -> str:
@@ -232,6 +224,7 @@ def run_settings(
         "overlap": getattr(plan, "overlap", None),
         "schedule": plan.name,
         "flow": arguments.flow,
+        "device": str(resolve_device(arguments.device)),  # float results differ between devices
         "focal": options.focal,
         "baseline": options.baseline,
         "viz_max": options.viz_max,
@@ -343,7 +336,7 @@ def add_predict_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--ply", type=frame_indices, metavar="FRAMES", help="point clouds of frames such as 0,10-12")
     run.add_argument("--resize", type=frame_size, metavar="HxW", help="run the network at this size")
     run.add_argument("--window", type=int, default=20, help="frames processed together (default 20)")
-    run.add_argument("--overlap", type=int, help="frames shared by windows (stream; default window // 5)")
+    run.add_argument("--overlap", type=int, help="frames shared by windows (stream; default max(1, window // 5))")
     run.add_argument("--iters", type=even_iterations, default=20, help="refinement iterations (default 20)")
     run.add_argument("--schedule", choices=("stream", "official"), default="stream", help="default stream")
     run.add_argument("--flow", choices=registered_flow_backends(), default="raft", help="default raft")

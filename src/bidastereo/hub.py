@@ -166,8 +166,9 @@ def download_checkpoint(
 
     A file already in ``cache`` (default :func:`cache_dir`) that passes the checks is returned
     without network access; one that fails them is downloaded again. ``validate(path)`` is
-    called on the downloaded file before it gets its final name; its exception (normally a
-    ``CheckpointError``) propagates unchanged. ``timeout`` is in seconds per socket operation.
+    called on the downloaded file before it gets its final name; a ``CheckpointError`` from it
+    is raised again naming the URL and the manual path, any other exception propagates
+    unchanged. ``timeout`` is in seconds per socket operation.
 
     Raises ``CheckpointError`` for an unknown name, and ``DownloadError`` when the file cannot
     be fetched or fails its sha256; the message names the URL and the path at which the file
@@ -202,7 +203,7 @@ def download_checkpoint(
         logger.info("downloading checkpoint %r from %s to %s", name, url, target)
         try:
             _fetch(url, temp, label=entry.filename, progress=progress, timeout=timeout)
-        except (OSError, http.client.HTTPException) as err:
+        except (OSError, http.client.HTTPException, ValueError) as err:  # ValueError: a malformed URL
             if isinstance(err, urllib.error.HTTPError):
                 err.close()  # it holds the open response
             raise DownloadError(
@@ -212,6 +213,10 @@ def download_checkpoint(
             _check(temp, entry, validate)
         except DownloadError as err:
             raise DownloadError(f"{err}; downloaded from {url}; {manual}") from err
+        except CheckpointError as err:
+            raise CheckpointError(
+                f"the file downloaded from {url} for {name!r} is not a valid checkpoint: {err}; {manual}"
+            ) from err
         os.replace(temp, target)
     except BaseException:
         temp.unlink(missing_ok=True)

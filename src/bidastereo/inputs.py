@@ -18,12 +18,15 @@ from .typing import Frame, FramePairs, Image, Video
 
 
 _FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+_NUMPY_FLOATS = (np.dtype(np.float16), np.dtype(np.float32), np.dtype(np.float64))
 
 
 def _as_tensor(x: Frame, what: str) -> Tensor:
     if isinstance(x, np.ndarray):
         if x.dtype != np.uint8 and not np.issubdtype(x.dtype, np.floating):
             raise InputError(f"{what} has dtype {x.dtype}; expected uint8 or floating point RGB in [0, 255]")
+        if x.dtype != np.uint8 and (x.dtype not in _NUMPY_FLOATS or not x.dtype.isnative):
+            x = x.astype(np.float32)  # torch takes neither big-endian nor long double arrays
         return torch.from_numpy(np.ascontiguousarray(x))
     if isinstance(x, Tensor):
         return x.detach()
@@ -43,13 +46,11 @@ def _channels_first(x: Tensor, what: str, prefer_last: bool) -> Tensor:
     raise ShapeError(f"{what} has shape {tuple(x.shape)}; expected {layout} with 3 RGB channels")
 
 
-def _checked(x: Tensor, what: str) -> Tensor:
-    """Dtype and value checks; returns float32 on the CPU."""
+def _check_values(x: Tensor, what: str) -> None:
+    """Dtype and value checks, on the tensor as given (no float32 copy of a whole video)."""
     if x.dtype != torch.uint8 and x.dtype not in _FLOAT_DTYPES:
         raise InputError(f"{what} has dtype {x.dtype}; expected uint8 or floating point RGB in [0, 255]")
-    integral = x.dtype == torch.uint8
-    x = x.to("cpu", torch.float32)
-    if not integral:
+    if x.dtype != torch.uint8:
         if not bool(torch.isfinite(x).all()):
             raise InputError(f"{what} contains NaN or infinite values")
         low, high = float(x.min()), float(x.max())
@@ -58,7 +59,10 @@ def _checked(x: Tensor, what: str) -> Tensor:
                 f"{what} has values in [{low:g}, {high:g}]; expected RGB in [0, 255] "
                 "(multiply frames in [0, 1] by 255)"
             )
-    return x
+
+
+def _as_float32(frame: Tensor) -> Image:
+    return frame.to("cpu", torch.float32)
 
 
 def video_frames(video: Video, side: str) -> Iterator[Image]:
@@ -77,9 +81,11 @@ def video_frames(video: Video, side: str) -> Iterator[Image]:
             )
         if tensor.shape[0] == 0:
             raise InputError(f"{side} video has no frames")
-        tensor = _checked(_channels_first(tensor, f"{side} video", prefer_last=isinstance(video, np.ndarray)), f"{side} video")
+        tensor = _channels_first(tensor, f"{side} video", prefer_last=isinstance(video, np.ndarray))
+        _check_values(tensor, f"{side} video")
         _check_size(tensor.shape[-2:], f"{side} video")
-        yield from tensor.unbind(0)
+        for frame in tensor.unbind(0):  # converted one frame at a time
+            yield _as_float32(frame)
         return
     if isinstance(video, (str, bytes)) or not isinstance(video, Iterable):
         raise InputError(
@@ -101,9 +107,10 @@ def checked_frame(frame: Frame, what: str) -> Image:
     tensor = _as_tensor(frame, what)
     if tensor.dim() != 3:
         raise ShapeError(f"{what} has shape {tuple(tensor.shape)}; expected [3, H, W] or [H, W, 3]")
-    tensor = _checked(_channels_first(tensor, what, prefer_last=isinstance(frame, np.ndarray)), what)
+    tensor = _channels_first(tensor, what, prefer_last=isinstance(frame, np.ndarray))
+    _check_values(tensor, what)
     _check_size(tensor.shape[-2:], what)
-    return tensor
+    return _as_float32(tensor)
 
 
 def _check_size(size: torch.Size, what: str) -> None:

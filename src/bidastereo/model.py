@@ -10,6 +10,7 @@ Example::
 from __future__ import annotations
 
 import logging
+import operator
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -28,7 +29,7 @@ from .ops import Padding
 from .schedule import Schedule, make_schedule
 from .streaming import WindowOptions, run_schedule
 from .typing import Disparity, DisparityVideo, FramePairs, Video
-from .weights import load_into, read_checkpoint
+from .weights import check_checkpoint, load_into, read_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -58,13 +59,38 @@ class DisparityResult:
         return disparity_to_depth(self.disparity, focal_px, baseline)
 
 
+def _mps_available() -> bool:
+    return getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+
+
 def default_device() -> torch.device:
     """CUDA if available, else Apple's MPS, else the CPU."""
     if torch.cuda.is_available():
         return torch.device("cuda")
-    if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+    if _mps_available():
         return torch.device("mps")
     return torch.device("cpu")
+
+
+def resolve_device(device: torch.device | str | None) -> torch.device:
+    """``device`` checked against this PyTorch installation (``None``: :func:`default_device`)."""
+    if device is None:
+        return default_device()
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise InputError(f"unknown device {device!r}; use 'cpu', 'cuda', 'cuda:1' or 'mps'") from None
+    if resolved.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"device {str(resolved)!r}: CUDA is not available in this PyTorch installation")
+        if resolved.index is not None and resolved.index >= torch.cuda.device_count():
+            raise InputError(f"device {str(resolved)!r}: only {torch.cuda.device_count()} CUDA devices are visible")
+    elif resolved.type == "mps":
+        if not _mps_available():
+            raise InputError(f"device {str(resolved)!r}: Apple's MPS is not available in this PyTorch installation")
+    elif resolved.type != "cpu":
+        raise InputError(f"device {str(resolved)!r} is not supported; use 'cpu', 'cuda' or 'mps'")
+    return resolved
 
 
 class StereoVideoModel:
@@ -82,7 +108,7 @@ class StereoVideoModel:
         flow: str | FlowBackend = "raft",
         device: torch.device | str | None = None,
     ) -> None:
-        self.device = torch.device(device) if device is not None else default_device()
+        self.device = resolve_device(device)
         self.network = network.to(self.device).eval()
         self.raft = raft.to(self.device).eval() if raft is not None else None
         self.flow = self._flow_backend(flow)
@@ -240,8 +266,13 @@ class StereoVideoModel:
         flow: str | FlowBackend | None,
     ) -> tuple[Schedule, WindowOptions, FlowBackend]:
         """Validate every option before any work; one clear error for the first bad one."""
-        if isinstance(iters, bool) or not isinstance(iters, int) or iters < 2 or iters % 2:
-            raise InputError(f"iters must be an even integer >= 2 (half of it runs at 1/16 and 1/8), got {iters!r}")
+        given = iters
+        try:
+            iters = operator.index(iters) if not isinstance(iters, bool) else None
+        except TypeError:
+            iters = None
+        if iters is None or iters < 2 or iters % 2:
+            raise InputError(f"iters must be an even integer >= 2 (half of it runs at 1/16 and 1/8), got {given!r}")
         if carry_state is not None and not isinstance(carry_state, bool):
             raise InputError(f"carry_state must be True, False or None, got {carry_state!r}")
         plan = make_schedule(schedule, window, overlap)
@@ -257,7 +288,7 @@ def _checkpoint_validator(config: BiDAStereoConfig) -> Callable[[os.PathLike[str
     """Check a downloaded file against the network's keys and shapes before it is kept."""
 
     def validate(path: os.PathLike[str]) -> None:
-        load_into({"raft": RAFT(config.raft), "stereo": BiDAStereoNet(config)}, read_checkpoint(path), f"download {str(path)!r}")
+        check_checkpoint(read_checkpoint(path), f"checkpoint {str(path)!r}", config)
 
     return validate
 

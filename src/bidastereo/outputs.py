@@ -63,6 +63,10 @@ MANIFEST_NAME = "predict.json"
 #: What to do with output files that exist: refuse them, replace them, or keep them.
 ExistingPolicy = Literal["refuse", "overwrite", "keep"]
 
+#: Where predict writes per-frame files, and the suffixes it writes (--overwrite clears them).
+OUTPUT_SUBFOLDERS = ("disparity", "depth", "viz", "pointcloud")
+OUTPUT_SUFFIXES = frozenset({".npy", ".png", ".pfm", ".ply"})
+
 _WRITERS: dict[str, Callable[..., Path]] = {
     "npy": write_npy_disparity,
     "png16": write_png16_disparity,
@@ -289,6 +293,8 @@ class PredictionWriter:
             for folder in [self.folder, *(self.folder / name for name in subfolders)]:
                 for path in remove_stale_temporaries(folder):
                     logger.info("removed %s, left by an interrupted run", path)
+        if self.existing == "overwrite":
+            self._remove_earlier_outputs()
         if not (self.existing == "keep" and self.manifest_path.is_file()):
             with AtomicFile(self.manifest_path, overwrite=self.existing == "overwrite") as output:
                 output.temporary_path.write_text(json.dumps(self.settings, indent=2) + "\n", encoding="utf-8")
@@ -299,6 +305,22 @@ class PredictionWriter:
                 self._video = VideoWriter(
                     self.video_path, self.options.viz_fps, overwrite=self.existing == "overwrite"
                 )
+
+    def _remove_earlier_outputs(self) -> None:
+        """--overwrite: delete every output of an earlier run, of any kind, before the first write.
+
+        Otherwise files that an interrupted overwrite had not reached yet would keep the earlier
+        run's values under the new settings, and a later --resume would keep them.
+        """
+        earlier = [path for path in (self.manifest_path, self.video_path) if path.is_file()]
+        for subfolder in OUTPUT_SUBFOLDERS:
+            folder = self.folder / subfolder
+            if folder.is_dir():
+                earlier += [path for path in folder.iterdir() if path.is_file() and path.suffix in OUTPUT_SUFFIXES]
+        for path in earlier:
+            path.unlink()
+        if earlier:
+            logger.info("--overwrite: removed %d files of an earlier run from %s", len(earlier), self.folder)
 
     def __enter__(self) -> PredictionWriter:
         return self

@@ -42,7 +42,7 @@ class _WindowRunner:
         self.images: dict[int, tuple[Tensor, Tensor]] = {}  # frame -> padded (left, right), CPU
         self.features: dict[int, tuple[Tensor, Tensor]] = {}  # frame -> (left, right) [1, C, h4, w4]
         self.flows: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}  # (frame, next frame) -> (forward, backward)
-        self.states: dict[int, Tensor] = {}  # frame -> motion state at the end of 1/16 [1, 48, h16, w16]
+        self.states: dict[int, Tensor] = {}  # frame -> motion state at the end of 1/16 [1, state, h16, w16]
 
     def add_frame(self, index: int, left: Tensor, right: Tensor) -> None:
         self.images[index] = (self.padding.pad(left), self.padding.pad(right))
@@ -127,6 +127,7 @@ def run_schedule(
     ``pairs`` yields checked ``(left, right)`` float32 ``[3, H, W]`` frames; ``padding_for``
     gives the padding for the frames' size. Holds the frames of about one window at a time.
     """
+    flow.reset()  # nothing of an earlier (perhaps abandoned) stream carries over
     runner: _WindowRunner | None = None
     read, total = 0, None
     index, previous, previous_output = 0, None, None

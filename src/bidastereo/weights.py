@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -26,7 +27,6 @@ from .io.atomic import check_output_path, write_bytes_atomically
 CHECKPOINT_PARTS: dict[str, str] = {"raft.model.": "raft", "": "stereo"}
 
 SAFETENSORS_SUFFIXES = (".safetensors",)
-PICKLE_SUFFIXES = (".pth", ".pt", ".ckpt", ".bin")
 
 
 def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Tensor]:
@@ -38,14 +38,16 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Tensor]:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist or is not a file")
-    if path.suffix.lower() in SAFETENSORS_SUFFIXES:
+    if path.suffix.lower() in SAFETENSORS_SUFFIXES or _looks_like_safetensors(path):
         try:
             state = load_file(str(path))
         except (SafetensorError, OSError, ValueError) as error:
             raise CheckpointError(f"{str(path)!r} is not a readable safetensors file: {error}") from None
     else:
         try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
+            with warnings.catch_warnings():  # torch's advice to use weights_only=False is not ours
+                warnings.simplefilter("ignore")
+                state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as error:  # the weights-only unpickler raises almost anything on bad bytes
             kind = "holds objects other than tensors" if isinstance(error, pickle.UnpicklingError) else "is corrupt"
             raise CheckpointError(
@@ -53,6 +55,13 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Tensor]:
                 f"({type(error).__name__}); only state dicts of tensors are accepted"
             ) from None
     return _as_state_dict(state, path)
+
+
+def _looks_like_safetensors(path: Path) -> bool:
+    """A safetensors file starts with an 8-byte header length and then ``{``, whatever its name."""
+    with open(path, "rb") as file:
+        head = file.read(9)
+    return len(head) == 9 and head[8:9] == b"{" and int.from_bytes(head[:8], "little") < path.stat().st_size
 
 
 def _as_state_dict(state: object, path: Path) -> dict[str, Tensor]:
@@ -123,6 +132,11 @@ def load_into(modules: Mapping[str, nn.Module], state: Mapping[str, Tensor], sou
     """
     expected = join_checkpoint({part: module.state_dict() for part, module in modules.items()})
     problems = checkpoint_problems(state, expected)
+    problems += [
+        f"{key}: holds NaN or infinite values"
+        for key, value in sorted(state.items())
+        if value.dtype.is_floating_point and not bool(torch.isfinite(value).all())
+    ]
     if problems:
         raise CheckpointError(f"{source} does not match the BiDAStereo network:\n  - " + "\n  - ".join(problems))
     cast = {key: value.to(expected[key].dtype) for key, value in state.items()}
@@ -147,20 +161,25 @@ def save_checkpoint(state: Mapping[str, Tensor], path: str | os.PathLike[str], *
     return write_bytes_atomically(path, data, overwrite=overwrite)
 
 
+def check_checkpoint(state: Mapping[str, Tensor], source: str, config=None) -> None:
+    """Raise :class:`CheckpointError` unless ``state`` loads into the networks of ``config``."""
+    from .config import BiDAStereoConfig
+    from .network import RAFT, BiDAStereoNet
+
+    config = config or BiDAStereoConfig()
+    load_into({"raft": RAFT(config.raft), "stereo": BiDAStereoNet(config)}, state, source)
+
+
 def convert_checkpoint(source: str | os.PathLike[str], destination: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
     """Check a ``.pth``/``.pt``/``.safetensors`` checkpoint against the network and save it as ``.safetensors``.
 
     The output keeps the authors' key layout (aliased keys included), so it loads anywhere the
     original does, without pickle.
     """
-    from .config import BiDAStereoConfig
-    from .network import RAFT, BiDAStereoNet
-
     destination = Path(destination)
     if destination.suffix.lower() not in SAFETENSORS_SUFFIXES:
         raise CheckpointError(f"cannot convert to {str(destination)!r}: the output must end in .safetensors")
     check_output_path(destination, overwrite=overwrite)  # before the (slow) read and check
     state = read_checkpoint(source)
-    config = BiDAStereoConfig()
-    load_into({"raft": RAFT(config.raft), "stereo": BiDAStereoNet(config)}, state, f"checkpoint {str(source)!r}")
+    check_checkpoint(state, f"checkpoint {str(source)!r}")
     return save_checkpoint(state, destination, overwrite=overwrite)
