@@ -29,7 +29,7 @@ from .ops import Padding
 from .schedule import Schedule, make_schedule
 from .streaming import WindowOptions, run_schedule
 from .typing import Disparity, DisparityVideo, FramePairs, Video
-from .weights import check_checkpoint, load_into, read_checkpoint
+from .weights import load_into, read_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -149,11 +149,21 @@ class StereoVideoModel:
         Names (``bidastereo-sf``, ``bidastereo-sf-dr``; see :mod:`bidastereo.hub`) are downloaded
         once into the cache directory (``$BIDASTEREO_CACHE``) and checked before use.
         """
-        validate = _checkpoint_validator(config or BiDAStereoConfig())
-        path = resolve_checkpoint(name_or_path, validate=validate, progress=progress)
-        return cls.from_state_dict(
-            read_checkpoint(path), config=config, flow=flow, device=device, source=f"checkpoint {str(path)!r}"
-        )
+        config = config or BiDAStereoConfig()
+        network, raft = BiDAStereoNet(config), RAFT(config.raft)
+        loaded = False  # whether the file the hub returns is the one last loaded without error
+
+        def load(path: os.PathLike[str]) -> None:
+            # The hub's check of a downloaded or cached file is the load itself: read once, build once.
+            nonlocal loaded
+            loaded = False
+            load_into({"raft": raft, "stereo": network}, read_checkpoint(path), f"checkpoint {str(path)!r}")
+            loaded = True
+
+        path = resolve_checkpoint(name_or_path, validate=load, progress=progress)
+        if not loaded:  # a path given by the user is not checked by the hub
+            load(path)
+        return cls(network, raft, flow=flow, device=device)
 
     def _flow_backend(self, flow: str | FlowBackend) -> FlowBackend:
         if isinstance(flow, FlowBackend):
@@ -282,15 +292,6 @@ class StereoVideoModel:
         options = WindowOptions(iters, share_between_windows=stream, carry_state=stream if carry_state is None else carry_state)
         backend = self.flow if flow is None else self._flow_backend(flow)
         return plan, options, backend
-
-
-def _checkpoint_validator(config: BiDAStereoConfig) -> Callable[[os.PathLike[str]], None]:
-    """Check a downloaded file against the network's keys and shapes before it is kept."""
-
-    def validate(path: os.PathLike[str]) -> None:
-        check_checkpoint(read_checkpoint(path), f"checkpoint {str(path)!r}", config)
-
-    return validate
 
 
 def _progress_reporter(progress: bool | ProgressCallback | None, total: int | None) -> Callable[[int | None], None]:
