@@ -292,7 +292,7 @@ def test_bad_input_is_refused_before_the_model_is_built(
         expected = f"cannot decode image file '{left / 'img0.png'}'"
     else:
         checkpoint = "bidastereo-nonexistent"
-        expected = "'bidastereo-nonexistent' is neither an existing file nor a registered name (bidastereo-sf, "
+        expected = "'bidastereo-nonexistent' is neither an existing file nor a registered name (bidastereo-compact, "
     out = tmp_path / "out"
     assert cli.main(["predict", str(left), str(right), "--checkpoint", checkpoint, "--out", str(out)]) == 2
     assert expected in error_line(capsys)

@@ -115,9 +115,11 @@ def _assert_nothing_left(folder: Path) -> None:
 
 
 def test_registry_metadata() -> None:
-    assert list_pretrained() == ["bidastereo-sf", "bidastereo-sf-dr"]
+    assert list_pretrained() == ["bidastereo-compact", "bidastereo-sf", "bidastereo-sf-dr"]
     for key, entry in PRETRAINED.items():
         assert entry.name == key
+        if entry.packaged is not None:  # bidastereo-compact: tested in test_trained_checkpoint.py
+            continue
         assert urlparse(entry.url).scheme == "https"
         assert entry.url.startswith(RELEASE)
         assert entry.url.rsplit("/", 1)[1] == entry.filename

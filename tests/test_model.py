@@ -45,7 +45,7 @@ def test_result_reports_its_settings(random_model):
     assert (result.disparity >= 0).all() and torch.isfinite(result.disparity).all()
     assert result.num_frames == 3 and result.frames_per_second > 0
     assert result.settings == {
-        "iters": 2, "window": 20, "overlap": 4, "carry_state": True, "schedule": "stream", "flow": "raft", "device": "cpu",
+        "iters": 2, "window": 20, "overlap": 4, "carry_state": False, "schedule": "stream", "flow": "raft", "device": "cpu",
     }
 
 
@@ -217,3 +217,13 @@ def test_any_float_numpy_dtype_is_accepted(random_model, dtype):
     reference = random_model.predict(left, right, iters=2).disparity
     as_numpy = [x.permute(0, 2, 3, 1).numpy().astype(dtype) for x in (left, right)]
     torch.testing.assert_close(random_model.predict(*as_numpy, iters=2).disparity, reference, atol=1e-4, rtol=0)
+
+
+def test_carry_state_is_off_unless_asked(random_model):
+    left, right = clip()
+    default = random_model.predict(left, right, iters=2, window=2, overlap=1)
+    independent = random_model.predict(left, right, iters=2, window=2, overlap=1, carry_state=False)
+    carried = random_model.predict(left, right, iters=2, window=2, overlap=1, carry_state=True)
+    assert default.settings["carry_state"] is False and carried.settings["carry_state"] is True
+    assert torch.equal(default.disparity, independent.disparity)
+    assert not torch.equal(default.disparity, carried.disparity)

@@ -112,7 +112,7 @@ def test_carried_state_enters_the_next_window_at_1_16():
 
     model.network.refine = spy
     left, right = random_clip(8)
-    model.predict(left, right, iters=2, window=5, overlap=2)  # windows [0, 5) and [3, 8)
+    model.predict(left, right, iters=2, window=5, overlap=2, carry_state=True)  # windows [0, 5) and [3, 8)
     (first_initial, first_final), (second_initial, _) = calls
     assert first_initial is None
     assert torch.equal(second_initial[:2], first_final[3:5])  # frames 3 and 4

@@ -21,7 +21,7 @@ from .flow import DISFlow, FlowBackend, RAFTFlow, register_flow_backend, registe
 from .hub import PRETRAINED, list_pretrained
 from .model import DisparityResult, StereoVideoModel
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "PRETRAINED",

@@ -30,17 +30,26 @@ from tqdm import tqdm
 
 from . import __version__
 from .errors import BiDAStereoError, CheckpointError, InputError
-from .evaluation import FORMAT_SUFFIXES, find_sequences, json_numbers, metrics_table, score_sequence
+from .evaluation import (
+    FORMAT_SUFFIXES,
+    FRAME_METRIC_COLUMNS,
+    find_frame_sequences,
+    find_sequences,
+    json_numbers,
+    metrics_table,
+    score_frame_sequence,
+    score_sequence,
+)
 from .flow import registered_flow_backends
-from .hub import list_pretrained
+from .hub import PRETRAINED, list_pretrained, packaged_checkpoint
 from .io import AtomicFile, StereoFrameFolders, StereoReader, open_stereo
 from .io.atomic import check_output_path
 from .io.images import FrameSize, resize_frame
-from .metrics import aggregate_metrics
-from .model import StereoVideoModel, resolve_device
+from .metrics import DEFAULT_MAX_FB_ERROR, DEFAULT_RELATIVE_FB_ERROR, aggregate_metrics
+from .model import StereoVideoModel, resolve_device, resolve_settings
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, ExistingPolicy, OutputOptions, PredictionWriter
 from .schedule import Schedule, make_schedule
-from .weights import convert_checkpoint
+from .weights import TrainedMetadata, convert_checkpoint, read_trained_metadata
 
 logger = logging.getLogger(__name__)
 
@@ -100,9 +109,9 @@ def even_iterations(text: str) -> int:
 def predict(arguments: argparse.Namespace) -> int:
     """``bidastereo predict``: write the disparity (and more) of every frame of a stereo video."""
     options = output_options(arguments)
-    plan = make_schedule(arguments.schedule, arguments.window, arguments.overlap)
     device = checked_device(arguments.device)
     checkpoint = checked_checkpoint(arguments.checkpoint)
+    plan, network = network_settings(arguments, checkpoint_metadata(checkpoint))
     reader = open_stereo(arguments.left, arguments.right)
     names = reader.frame_names if isinstance(reader, StereoFrameFolders) else None
     input_size = first_frame_size(reader)
@@ -111,7 +120,7 @@ def predict(arguments: argparse.Namespace) -> int:
     writer = PredictionWriter(
         Path(arguments.out),
         options,
-        run_settings(arguments, options, plan, checkpoint),
+        run_settings(arguments, options, checkpoint, network),
         existing=existing_policy(arguments),
         scale_frames=plan.window_size,
     )
@@ -121,14 +130,15 @@ def predict(arguments: argparse.Namespace) -> int:
         return 0
     logger.info("input: %d x %d (HxW), %s frames", *input_size, reader.frame_count or "unknown number of")
 
-    model = StereoVideoModel.from_pretrained(checkpoint, flow=arguments.flow, device=device, progress=True)
+    model = StereoVideoModel.from_pretrained(checkpoint, flow=network["flow"], device=device, progress=True)
     left_images: dict[int, np.ndarray] = {}
-    frames = model.stream(
+    frames = model.stream(  # every setting given, so the run uses exactly what predict.json records
         network_inputs(reader, arguments.resize, options.ply_frames, left_images),
-        iters=arguments.iters,
-        window=arguments.window,
-        overlap=arguments.overlap,
-        schedule=arguments.schedule,
+        iters=network["iters"],
+        window=network["window"],
+        overlap=network["overlap"],
+        carry_state=network["carry_state"],
+        schedule=network["schedule"],
     )
     start, count = time.perf_counter(), 0
     with writer, tqdm(total=reader.frame_count, unit="frame", desc="disparity", disable=None) as bar:
@@ -174,15 +184,52 @@ def checked_device(name: str | None) -> torch.device | None:
 
 
 def checked_checkpoint(value: str) -> str:
-    """``--checkpoint``: an existing file or a registered name (downloaded once, on purpose)."""
+    """``--checkpoint``: an existing file or a registered name (packaged, or downloaded once, on purpose)."""
     if Path(value).expanduser().is_file():
         return value
     if value in list_pretrained():
-        logger.info("checkpoint %r is downloaded into the cache unless it is there already", value)
+        if PRETRAINED[value].packaged is not None:
+            packaged_checkpoint(value)  # a clear error now if this installation lacks the file
+        else:
+            logger.info("checkpoint %r is downloaded into the cache unless it is there already", value)
         return value
     raise CheckpointError(
         f"--checkpoint {value!r} is neither an existing file nor a registered name ({', '.join(list_pretrained())})"
     )
+
+
+def checkpoint_metadata(checkpoint: str) -> TrainedMetadata | None:
+    """The header of a checkpoint trained by this library (flow, recommended settings), read
+    before the model is built; ``None`` for the authors' checkpoints."""
+    path = Path(checkpoint).expanduser()
+    if path.is_file():
+        return read_trained_metadata(path)
+    if PRETRAINED[checkpoint].packaged is not None:
+        return read_trained_metadata(packaged_checkpoint(checkpoint))
+    return None  # the downloaded names are the authors' checkpoints, which recommend nothing
+
+
+def network_settings(
+    arguments: argparse.Namespace, trained: TrainedMetadata | None
+) -> tuple[Schedule, dict[str, object]]:
+    """The schedule and every network setting of the run: the options given, else the
+    checkpoint's recommendation, else the library's defaults (``resolve_settings``)."""
+    chosen = resolve_settings(
+        trained.recommended if trained is not None else {},
+        iters=arguments.iters,
+        window=arguments.window,
+        overlap=arguments.overlap,
+        schedule=arguments.schedule,
+    )
+    plan = make_schedule(chosen["schedule"], chosen["window"], chosen["overlap"])
+    return plan, {
+        "iters": chosen["iters"],
+        "window": plan.window_size,
+        "overlap": getattr(plan, "overlap", None),
+        "carry_state": chosen["carry_state"],
+        "schedule": plan.name,
+        "flow": arguments.flow or (trained.flow if trained is not None else "raft"),
+    }
 
 
 def first_frame_size(reader: StereoReader) -> FrameSize:
@@ -209,9 +256,9 @@ def existing_policy(arguments: argparse.Namespace) -> ExistingPolicy:
 
 
 def run_settings(
-    arguments: argparse.Namespace, options: OutputOptions, plan: Schedule, checkpoint: str
+    arguments: argparse.Namespace, options: OutputOptions, checkpoint: str, network: dict[str, object]
 ) -> dict[str, object]:
-    """Everything that determines the output values; ``--resume`` requires the same."""
+    """Everything that determines the output values, as used; ``--resume`` requires the same."""
     checkpoint_path = Path(checkpoint).expanduser()
     return {
         "bidastereo": __version__,
@@ -219,11 +266,12 @@ def run_settings(
         "right": str(Path(arguments.right).resolve()) if arguments.right is not None else None,
         "checkpoint": str(checkpoint_path.resolve()) if checkpoint_path.is_file() else checkpoint,
         "resize": list(arguments.resize) if arguments.resize else None,
-        "iters": arguments.iters,
-        "window": plan.window_size,
-        "overlap": getattr(plan, "overlap", None),
-        "schedule": plan.name,
-        "flow": arguments.flow,
+        "iters": network["iters"],
+        "window": network["window"],
+        "overlap": network["overlap"],
+        "carry_state": network["carry_state"],
+        "schedule": network["schedule"],
+        "flow": network["flow"],
         "device": str(resolve_device(arguments.device)),  # float results differ between devices
         "focal": options.focal,
         "baseline": options.baseline,
@@ -262,10 +310,20 @@ def convert_weights(arguments: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------- evaluate
+FRAME_SCORES_LEGEND = (
+    "(consist: mean |d[t+1](x + f) - d[t](x)| in px along the left view's flow; "
+    "photo: mean |right(x - d) - left(x)| in grey levels; used%: % of pixels scored)"
+)
+
+
 def evaluate(arguments: argparse.Namespace) -> int:
-    """``bidastereo evaluate``: EPE and temporal EPE of predicted files against ground truth."""
+    """``bidastereo evaluate``: EPE and temporal EPE of predicted files against ground truth (``--gt``),
+    or, without ground truth, their flow consistency and photometric error on the frames (``--left``)."""
+    check_evaluate_options(arguments)
     if arguments.json is not None:
         check_output_path(Path(arguments.json), overwrite=arguments.overwrite)
+    if arguments.gt is None:
+        return evaluate_on_frames(arguments)
     sequences = find_sequences(
         Path(arguments.pred),
         Path(arguments.gt),
@@ -277,15 +335,75 @@ def evaluate(arguments: argparse.Namespace) -> int:
         (sequence.name, len(sequence.predictions), score_sequence(sequence, strict=arguments.strict))
         for sequence in sequences
     ]
+    header = {"pred": str(arguments.pred), "gt": str(arguments.gt), "strict": arguments.strict}
+    return report_scores(arguments, rows, header)
+
+
+def check_evaluate_options(arguments: argparse.Namespace) -> None:
+    """``--gt`` and its options, or ``--left``/``--right``: one of the two ways, not a mix."""
+    if arguments.gt is not None:
+        frames = [option for option in ("left", "right") if getattr(arguments, option) is not None]
+        if frames:
+            raise InputError(
+                " and ".join(f"--{option}" for option in frames) + " are for scores without ground truth; "
+                "leave them out with --gt"
+            )
+        return
+    if arguments.left is None:
+        raise InputError(
+            "pass --gt DIR to score against ground truth, or --left and --right (the stereo frames) "
+            "to score without it"
+        )
+    truth_only = [
+        option
+        for option, used in (
+            ("--gt-format", arguments.gt_format is not None),
+            ("--mask", arguments.mask is not None),
+            ("--strict", arguments.strict),
+        )
+        if used
+    ]
+    if truth_only:
+        raise InputError(f"{', '.join(truth_only)} apply to ground truth and need --gt")
+
+
+def evaluate_on_frames(arguments: argparse.Namespace) -> int:
+    """``evaluate`` without ground truth: flow consistency and photometric error of each sequence."""
+    right = Path(arguments.right) if arguments.right is not None else None
+    sequences = find_frame_sequences(
+        Path(arguments.pred), Path(arguments.left), right, prediction_format=arguments.pred_format
+    )
+    rows = []
+    for sequence in sequences:
+        logger.info("scoring %s (%d frames)", sequence.name, len(sequence.predictions))
+        rows.append((sequence.name, len(sequence.predictions), score_frame_sequence(sequence)))
+    header = {
+        "pred": str(arguments.pred),
+        "left": str(arguments.left),
+        "right": str(arguments.right) if arguments.right is not None else None,
+        "consistency": {
+            "flow": "OpenCV DIS, preset medium, left view, full resolution",
+            "max_fb_error": DEFAULT_MAX_FB_ERROR,
+            "relative_fb_error": DEFAULT_RELATIVE_FB_ERROR,
+        },
+    }
+    return report_scores(arguments, rows, header, columns=FRAME_METRIC_COLUMNS, legend=FRAME_SCORES_LEGEND)
+
+
+def report_scores(
+    arguments: argparse.Namespace,
+    rows: list[tuple[str, int, dict[str, float]]],
+    header: dict[str, object],
+    **table: object,
+) -> int:
+    """Print the table of ``rows`` (and a frame-weighted ``all`` row); write ``--json`` if asked."""
     frames = sum(count for _, count, _ in rows)
     overall = aggregate_metrics([metrics for _, _, metrics in rows], weights=[count for _, count, _ in rows])
     total_row = [("all (frame-weighted)", frames, overall)] if len(rows) > 1 else []
-    print(metrics_table(rows + total_row))
+    print(metrics_table(rows + total_row, **table))
     if arguments.json is not None:
         report = {
-            "pred": str(arguments.pred),
-            "gt": str(arguments.gt),
-            "strict": arguments.strict,
+            **header,
             "sequences": [
                 {"name": name, "frames": count, "metrics": json_numbers(metrics)} for name, count, metrics in rows
             ],
@@ -297,6 +415,126 @@ def evaluate(arguments: argparse.Namespace) -> int:
             )
         logger.info("wrote %s", arguments.json)
     return 0
+
+
+# --------------------------------------------------------------------------------- synth and train
+def synth(arguments: argparse.Namespace) -> int:
+    """Write a procedural clip with its exact ground truth (``bidastereo.synthetic``)."""
+    from .synthetic import SceneOptions, generate_clip, save_clip
+
+    height, width = arguments.size
+    options = SceneOptions(height=height, width=width, frames=arguments.frames)
+    Path(arguments.out).mkdir(parents=True, exist_ok=True)
+    save_clip(generate_clip(arguments.seed, options), arguments.out, overwrite=arguments.overwrite)
+    print(f"wrote {arguments.frames} frames of {width}x{height} (seed {arguments.seed}) to {arguments.out}: left/ right/ disparity/ occluded/")
+    return 0
+
+
+#: ``train`` options that map one to one onto :class:`~bidastereo.training.Recipe` fields.
+RECIPE_OPTIONS = (
+    "config", "steps", "batch_size", "frames", "iters", "learning_rate", "precision", "stream_training",
+    "overlap", "seed", "data", "data_format", "init", "flow", "validate_every", "checkpoint_every",
+)
+
+
+def train(arguments: argparse.Namespace) -> int:
+    """Train (or resume, or fine-tune) in a run folder; optionally export the weights at the end."""
+    from dataclasses import asdict
+
+    from .training import RECIPES, Recipe, Trainer, export_weights
+
+    base = RECIPES[arguments.recipe]
+    changes = {name: getattr(arguments, name) for name in RECIPE_OPTIONS if getattr(arguments, name) is not None}
+    if arguments.size is not None:
+        changes["height"], changes["width"] = arguments.size
+    recipe = Recipe(**{**asdict(base), **changes})
+    if arguments.export:
+        if recipe.flow == "raft":
+            raise InputError("--export writes checkpoints without RAFT, so a model trained with flow 'raft' cannot be "
+                             "exported; its weights stay in RUN/checkpoint.pt (train with --flow dis to export)")
+        check_output_path(Path(arguments.export), overwrite=arguments.overwrite)
+        _export_card(arguments.export_metadata)  # a bad card fails now, not after hours of training
+    if arguments.threads:
+        torch.set_num_threads(arguments.threads)
+    trainer = Trainer(recipe, arguments.run, device=resolve_device(arguments.device or "cpu"))
+    if trainer.state.step:
+        print(f"resuming {arguments.run} at step {trainer.state.step} of {recipe.steps}", file=sys.stderr)
+    trainer.run(progress=not arguments.no_progress)
+    state = trainer.state
+    print(f"step {state.step} of {recipe.steps}; best validation EPE {state.best_validation_epe:.3f} px; "
+          f"{state.elapsed_seconds / 3600:.2f} h of training in {arguments.run}")
+    if arguments.export:
+        card = _export_card(arguments.export_metadata)
+        recommended = card.pop("recommended", None)
+        path = export_weights(trainer, arguments.export, recommended=recommended, metadata=card, overwrite=arguments.overwrite)
+        print(f"exported fp16 weights to {path}")
+    return 0
+
+
+def _export_card(path: str | None) -> dict:
+    """The ``--export-metadata`` JSON object: ``recommended`` settings and measured quality (or ``{}``)."""
+    if path is None:
+        return {}
+    try:
+        card = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise InputError(f"--export-metadata {path!r} is not a readable JSON file: {error}") from None
+    if not isinstance(card, dict):
+        raise InputError(f"--export-metadata {path!r} must hold a JSON object")
+    return card
+
+
+def add_synth_arguments(make: argparse.ArgumentParser) -> None:
+    make.add_argument("out", metavar="OUT", help="output folder (left/, right/, disparity/, occluded/)")
+    make.add_argument("--frames", type=positive_integer, default=20, help="clip length (default 20)")
+    make.add_argument("--size", type=frame_size, default=(256, 320), metavar="HxW", help="frame size (default 256x320)")
+    make.add_argument("--seed", type=int, default=0, help="scene seed (default 0); the same seed gives the same clip")
+    make.add_argument("--overwrite", action="store_true", help="replace existing files in OUT")
+    make.set_defaults(command=synth)
+
+
+def add_train_arguments(run: argparse.ArgumentParser) -> None:
+    run.add_argument("run", metavar="RUN", help="run folder: checkpoint.pt, train.log, recipe.json; resumed if present")
+    run.add_argument("--recipe", choices=("compact", "compact-stream", "default"), default="compact",
+                     help="starting recipe: compact (stage 1 of the shipped model, default), compact-stream "
+                     "(its stage 2) or default (Recipe())")
+    run.add_argument("--config", help="compact, official, or a JSON file of BiDAStereoConfig.to_dict()")
+    run.add_argument("--steps", type=positive_integer)
+    run.add_argument("--batch-size", type=positive_integer)
+    run.add_argument("--frames", type=positive_integer, help="frames per training window")
+    run.add_argument("--size", type=frame_size, metavar="HxW", help="training crop, multiples of 32")
+    run.add_argument("--iters", type=even_iterations, help="refinement iterations (as at inference)")
+    run.add_argument("--learning-rate", type=positive_number)
+    run.add_argument("--precision", choices=("bf16", "fp16", "fp32"), help="autocast type (bf16: CPU or CUDA)")
+    run.add_argument("--stream-training", action="store_true", default=None,
+                     help="two windows per clip, the second carrying the first's motion state")
+    run.add_argument("--overlap", type=positive_integer, help="frames the two windows share (stream training)")
+    run.add_argument("--seed", type=int)
+    run.add_argument("--data", help="synthetic (default), or a folder of sequences with left/ right/ disparity/")
+    run.add_argument("--data-format", choices=("npy", "png16", "pfm", "sintel"), help="disparity files of --data")
+    run.add_argument("--init", help="checkpoint to fine-tune from (same configuration)")
+    run.add_argument("--flow", choices=registered_flow_backends(), help="frozen flow backend (default dis)")
+    run.add_argument("--validate-every", type=positive_integer)
+    run.add_argument("--checkpoint-every", type=positive_integer)
+    run.add_argument("--device", help="cpu (default), cuda, cuda:1, mps")
+    run.add_argument("--threads", type=positive_integer, help="torch CPU threads")
+    run.add_argument("--export", metavar="OUT.safetensors", help="when the run is complete, save its fp16 weights here")
+    run.add_argument("--export-metadata", metavar="CARD.json",
+                     help="JSON object merged into the export's metadata; its 'recommended' key sets the inference defaults")
+    run.add_argument("--overwrite", action="store_true", help="replace the --export file if it exists")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(command=train)
+
+
+def positive_integer(text: str) -> int:
+    """An integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 # --------------------------------------------------------------------------------- parser and main
@@ -316,6 +554,8 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     convert.set_defaults(command=convert_weights)
     add_evaluate_arguments(commands.add_parser("evaluate", parents=[common], help="metrics against ground truth"))
+    add_synth_arguments(commands.add_parser("synth", parents=[common], help="a synthetic stereo clip with ground truth"))
+    add_train_arguments(commands.add_parser("train", parents=[common], help="train or fine-tune the stereo network"))
     return parser
 
 
@@ -335,11 +575,16 @@ def add_predict_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--viz-fps", type=positive_number, default=30.0, help="frame rate of viz.mp4 (default 30)")
     run.add_argument("--ply", type=frame_indices, metavar="FRAMES", help="point clouds of frames such as 0,10-12")
     run.add_argument("--resize", type=frame_size, metavar="HxW", help="run the network at this size")
-    run.add_argument("--window", type=int, default=20, help="frames processed together (default 20)")
-    run.add_argument("--overlap", type=int, help="frames shared by windows (stream; default max(1, window // 5))")
-    run.add_argument("--iters", type=even_iterations, default=20, help="refinement iterations (default 20)")
-    run.add_argument("--schedule", choices=("stream", "official"), default="stream", help="default stream")
-    run.add_argument("--flow", choices=registered_flow_backends(), default="raft", help="default raft")
+    recommended = "the checkpoint's recommendation, else"
+    run.add_argument("--window", type=int, help=f"frames processed together (default: {recommended} 20)")
+    run.add_argument(
+        "--overlap", type=int, help=f"frames shared by windows (stream; default: {recommended} max(1, window // 5))"
+    )
+    run.add_argument("--iters", type=even_iterations, help=f"refinement iterations (default: {recommended} 20)")
+    run.add_argument("--schedule", choices=("stream", "official"), help=f"default: {recommended} stream")
+    run.add_argument(
+        "--flow", choices=registered_flow_backends(), help="default: the checkpoint's (raft for the authors')"
+    )
     run.add_argument("--device", help="cpu, cuda, cuda:1, mps (default: CUDA, else MPS, else CPU)")
     existing = run.add_mutually_exclusive_group()
     existing.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -350,7 +595,13 @@ def add_predict_arguments(run: argparse.ArgumentParser) -> None:
 def add_evaluate_arguments(score: argparse.ArgumentParser) -> None:
     """The options of ``evaluate``."""
     score.add_argument("--pred", required=True, metavar="DIR", help="predictions (or a predict --out folder)")
-    score.add_argument("--gt", required=True, metavar="DIR", help="ground truth (or one subfolder per sequence)")
+    score.add_argument("--gt", metavar="DIR", help="ground truth (or one subfolder per sequence)")
+    score.add_argument(
+        "--left",
+        metavar="DIR_OR_VIDEO",
+        help="without --gt: left frames (folder, video, side-by-side video, or one subfolder per sequence)",
+    )
+    score.add_argument("--right", metavar="DIR_OR_VIDEO", help="without --gt: right frames (none for side-by-side)")
     score.add_argument("--pred-format", choices=tuple(FORMAT_SUFFIXES), help="default: from the suffix")
     score.add_argument(
         "--gt-format", choices=tuple(FORMAT_SUFFIXES), help="default: from the suffix (.png: png16)"

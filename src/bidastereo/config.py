@@ -6,7 +6,7 @@ dataclasses, so a narrower variant is a different config, not an edit of the net
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 
 def _require(condition: bool, message: str) -> None:
@@ -83,3 +83,51 @@ class BiDAStereoConfig:
     iters: int = 20  # refinement iterations at 1/4; half as many at 1/8 and at 1/16
     pad_multiple: int = 32  # frames are padded to multiples of this
     min_padded_size: int = 128  # RAFT's 4-level pyramid needs padded sides of at least this
+
+    @classmethod
+    def compact(cls) -> BiDAStereoConfig:
+        """The compact model trained by this library (``bidastereo-compact``, 1.74 M parameters).
+
+        Narrower encoder, update module and heads than the released checkpoints, meant to run
+        with a weight-free flow backend (DIS): it is trained with one, so no RAFT is shipped.
+        Padded sides need only be multiples of 32 (no RAFT pyramid to feed).
+        """
+        encoder = EncoderConfig(widths=(32, 48, 64), output_dim=128)
+        stereo = StereoConfig(
+            encoder=encoder,
+            hidden_dim=64,
+            context_dim=64,
+            motion_state_dim=24,
+            motion_dim=64,
+            corr_group_dim=48,
+            motion_corr_dim=96,
+            motion_flow_dims=(64, 32),
+            head_dim=128,
+        )
+        return cls(stereo=stereo, iters=8, min_padded_size=32)
+
+    def to_dict(self) -> dict:
+        """Plain nested dict (JSON-serialisable) of every field; :meth:`from_dict` inverts it."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> BiDAStereoConfig:
+        """Rebuild a config from :meth:`to_dict`'s output; unknown or missing keys are an error."""
+        try:
+            raft = dict(data["raft"])
+            stereo = dict(data["stereo"])
+            raft["encoder"] = EncoderConfig(**_tuples(raft["encoder"]))
+            stereo["encoder"] = EncoderConfig(**_tuples(stereo["encoder"]))
+            rest = {k: v for k, v in data.items() if k not in ("raft", "stereo")}
+            return cls(raft=RAFTConfig(**_tuples(raft)), stereo=StereoConfig(**_tuples(stereo)), **rest)
+        except (KeyError, TypeError) as error:
+            raise ValueError(f"invalid configuration: cannot rebuild BiDAStereoConfig from {data!r} ({error})") from None
+
+
+def _tuples(fields: dict) -> dict:
+    """JSON turns tuples into lists; config fields that are sequences are tuples (hashable, frozen)."""
+    return {k: tuple(_tuples_deep(v)) if isinstance(v, list) else v for k, v in fields.items()}
+
+
+def _tuples_deep(values: list) -> list:
+    return [tuple(_tuples_deep(v)) if isinstance(v, list) else v for v in values]

@@ -8,26 +8,40 @@ A folder written by ``bidastereo predict`` counts as the sequence of its ``dispa
 
 Valid pixels: finite ground truth; for ``png16`` ground truth also non-zero (KITTI's "no
 ground truth"); with masks, also zero in the mask (Sintel's occlusion convention).
+
+Without ground truth, prediction folders are paired with their stereo frames instead (a frame
+folder by the left images' stems, a video by order) and scored by the flow consistency and the
+photometric error of :mod:`bidastereo.metrics`, reading one frame pair at a time.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError, ReadError, ShapeError
-from .io import natural_sort_key, read_disparity, read_sintel_occlusion
-from .metrics import METRIC_NAMES, sequence_metrics
+from .io import StereoFrameFolders, StereoReader, natural_sort_key, open_stereo, read_disparity, read_sintel_occlusion
+from .io.frames import IMAGE_EXTENSIONS
+from .metrics import METRIC_NAMES, PixelScore, flow_consistency_from_frames, photometric_error, sequence_metrics
 
 #: Formats of disparity files and the suffix of each.
 FORMAT_SUFFIXES: dict[str, str] = {"npy": ".npy", "pfm": ".pfm", "png16": ".png", "sintel": ".png"}
 
 #: The format assumed for a folder whose files all have one of these suffixes.
 DEFAULT_FORMATS: dict[str, str] = {".npy": "npy", ".pfm": "pfm", ".png": "png16"}
+
+#: Keys of the scores without ground truth, in table order, with their column titles.
+FRAME_METRIC_COLUMNS: dict[str, str] = {
+    "flow_consistency_mean": "consist",
+    "flow_consistency_used": "used%",
+    "photometric_mean": "photo",
+    "photometric_used": "used%",
+}
 
 
 @dataclass(frozen=True)
@@ -201,20 +215,148 @@ def check_same_size(first: np.ndarray, first_path: Path, second: np.ndarray, sec
         )
 
 
-def metrics_table(rows: Sequence[tuple[str, int, Mapping[str, float]]]) -> str:
-    """A plain-text table of ``(name, frames, metrics)`` rows: EPE in px, bad pixels in percent."""
-    titles = [
-        name.replace("temp_epe", "tepe").replace("_mean", "").replace("_bad_", ">").removesuffix("px")
-        for name in METRIC_NAMES
-    ]
+def metrics_table(
+    rows: Sequence[tuple[str, int, Mapping[str, float]]],
+    columns: Mapping[str, str] | None = None,
+    legend: str = "(epe, tepe: mean error in px; '>N': % of errors above N px)",
+) -> str:
+    """A plain-text table of ``(name, frames, metrics)`` rows, one column per key of ``columns``.
+
+    ``columns`` maps metric keys to titles; by default the ground-truth metrics (EPE in px, bad
+    pixels in percent).
+    """
+    if columns is None:
+        columns = {
+            name: name.replace("temp_epe", "tepe").replace("_mean", "").replace("_bad_", ">").removesuffix("px")
+            for name in METRIC_NAMES
+        }
     width = max(len("sequence"), *(len(name) for name, _, _ in rows))
-    lines = [f"{'sequence':<{width}}  {'frames':>6}" + "".join(f"  {title:>8}" for title in titles)]
+    lines = [f"{'sequence':<{width}}  {'frames':>6}" + "".join(f"  {title:>8}" for title in columns.values())]
     for name, frames, metrics in rows:
-        lines.append(f"{name:<{width}}  {frames:>6}" + "".join(f"  {metrics[key]:>8.3f}" for key in METRIC_NAMES))
-    lines.append("(epe, tepe: mean error in px; '>N': % of errors above N px)")
+        lines.append(f"{name:<{width}}  {frames:>6}" + "".join(f"  {metrics[key]:>8.3f}" for key in columns))
+    lines.append(legend)
     return "\n".join(lines)
 
 
 def json_numbers(metrics: Mapping[str, float]) -> dict[str, float | None]:
     """Metrics with NaN (no valid pixel) as ``None``, which JSON can hold."""
     return {key: None if math.isnan(value) else value for key, value in metrics.items()}
+
+
+# --------------------------------------------------------------------------------- without ground truth
+@dataclass(frozen=True)
+class FrameSequence:
+    """The stereo frames and the paired prediction files of one sequence without ground truth."""
+
+    name: str
+    frames: StereoReader
+    frames_label: str
+    predictions: list[Path]
+    prediction_format: str
+
+
+def find_frame_sequences(
+    predictions: Path, left: Path, right: Path | None, *, prediction_format: str | None = None
+) -> list[FrameSequence]:
+    """Pair prediction folders with stereo inputs, then each folder's files with the frames.
+
+    ``left``/``right`` are what :func:`~bidastereo.io.open_stereo` takes (two frame folders, two
+    videos, one side-by-side video), or two roots of per-sequence frame subfolders, paired by
+    name with the prediction subfolders. Frame folders pair with prediction files by the left
+    images' stems; videos by order, and their frame counts must agree.
+    """
+    prediction_folders = sequence_folders(predictions, "predictions", predict_layout=True)
+    inputs = stereo_inputs(left, right)
+    if (None in prediction_folders) != (None in inputs):
+        raise InputError(
+            f"predictions '{predictions}' and frames '{left}' differ in layout: one is a single sequence, "
+            "the other a folder of sequence subfolders"
+        )
+    check_names_match(list(prediction_folders), list(inputs), f"predictions '{predictions}'", f"frames '{left}'")
+    sequences = []
+    for key, folder in prediction_folders.items():
+        found_format, files = disparity_files(folder, prediction_format, "--pred-format")
+        reader = open_stereo(*inputs[key])
+        label = f"the stereo input '{inputs[key][0]}'"
+        if isinstance(reader, StereoFrameFolders):
+            stems = [path.stem for path in files]
+            check_names_match(stems, reader.frame_names, f"predictions '{folder}'", f"left frames '{reader.left_dir}'")
+        elif reader.frame_count is not None and reader.frame_count != len(files):
+            raise InputError(f"{label} has {reader.frame_count} frames but predictions '{folder}' have {len(files)}")
+        name = key if key is not None else predictions.resolve().name
+        sequences.append(FrameSequence(name, reader, label, files, found_format))
+    return sequences
+
+
+def stereo_inputs(left: Path, right: Path | None) -> dict[str | None, tuple[Path, Path | None]]:
+    """``{None: (left, right)}`` for one stereo input, else ``{name: (left/name, right/name)}``."""
+    if not left.is_dir() or holds_images(left):
+        return {None: (left, right)}
+    left_names = image_subfolders(left)
+    if not left_names:
+        raise InputError(f"frames folder '{left}' holds no images, nor subfolders of them")
+    if right is None or not right.is_dir():
+        raise InputError(f"'{left}' holds sequence subfolders: pass --right, a folder with the same subfolders")
+    check_names_match(left_names, image_subfolders(right), f"left frames '{left}'", f"right frames '{right}'")
+    return {name: (left / name, right / name) for name in left_names}
+
+
+def holds_images(folder: Path) -> bool:
+    """Whether ``folder`` holds a visible image file that the frame-folder reader reads."""
+    return any(path.suffix.lower() in IMAGE_EXTENSIONS for path in _visible_files(folder))
+
+
+def image_subfolders(root: Path) -> list[str]:
+    """The names of the subfolders of ``root`` that hold images, in natural order."""
+    names = [child.name for child in root.iterdir() if child.is_dir() and holds_images(child)]
+    return sorted(names, key=natural_sort_key)
+
+
+def score_frame_sequence(sequence: FrameSequence) -> dict[str, float]:
+    """Flow consistency and photometric error of one sequence, reading one frame pair at a time.
+
+    Returns the keys of :data:`FRAME_METRIC_COLUMNS`: the means (px, grey levels) and the
+    percentages of pixels each could use. A one-frame sequence has no consistency (NaN).
+    """
+    consistency: list[PixelScore] = []
+    photometric: list[PixelScore] = []
+    previous: tuple[np.ndarray, np.ndarray] | None = None
+    count = len(sequence.predictions)
+    read = 0
+    with closing(iter(sequence.frames)) as pairs:
+        for left, right in pairs:
+            if read == count:
+                raise InputError(
+                    f"{sequence.frames_label} has more frames than the {count} predictions in "
+                    f"'{sequence.predictions[0].parent}'"
+                )
+            disparity = read_prediction(sequence.predictions[read], sequence.prediction_format, left, read, sequence)
+            photometric.append(photometric_error(left[None], right[None], disparity[None]))
+            if previous is not None:
+                consistency.append(
+                    flow_consistency_from_frames(np.stack((previous[0], left)), np.stack((previous[1], disparity)))
+                )
+            previous = (left, disparity)
+            read += 1
+    if read != count:
+        raise InputError(
+            f"{sequence.frames_label} has {read} frames but there are {count} predictions in "
+            f"'{sequence.predictions[0].parent}'"
+        )
+    flow, photo = PixelScore.pooled(consistency), PixelScore.pooled(photometric)
+    values = (flow.mean, 100 * flow.used_fraction, photo.mean, 100 * photo.used_fraction)
+    return dict(zip(FRAME_METRIC_COLUMNS, values))
+
+
+def read_prediction(path: Path, format_name: str, left: np.ndarray, index: int, sequence: FrameSequence) -> np.ndarray:
+    """Prediction ``path``, which must be finite and of the size of its left frame ``left``."""
+    disparity = read_disparity(path, format_name)
+    if disparity.shape != left.shape[:2]:
+        raise ShapeError(
+            f"'{path}' is {disparity.shape[0]}x{disparity.shape[1]} (HxW) but frame {index} of "
+            f"{sequence.frames_label} is {left.shape[0]}x{left.shape[1]}"
+        )
+    non_finite = int((~np.isfinite(disparity)).sum())
+    if non_finite:
+        raise InputError(f"'{path}' holds {non_finite} NaN or infinite values")
+    return disparity

@@ -1,7 +1,11 @@
-"""The registry of the authors' pretrained checkpoints, and their download into a local cache.
+"""The registry of pretrained checkpoints, and the download of the authors' into a local cache.
 
-BiDAStereo's weights are published as GitHub release assets, not shipped in the wheel, so a
-model built from a registered name fetches its ``.pth`` file once and reads it from the cache
+``bidastereo-compact``, the compact model trained by this library, is *packaged*: its
+``.safetensors`` file ships inside the wheel (``bidastereo/pretrained/``, found with
+:mod:`importlib.resources`) and is loaded without any network access.
+
+The authors' weights are published as GitHub release assets, not shipped in the wheel, so a
+model built from one of their names fetches its ``.pth`` file once and reads it from the cache
 afterwards. The download is written to a uniquely named ``.part`` file next to its final name,
 checked (sha256 when the registry has one, then the caller's ``validate`` function), and only
 then renamed with :func:`os.replace`: an interrupted, truncated or invalid download never leaves
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import http.client
+import importlib.resources
 import logging
 import os
 import tempfile
@@ -31,10 +36,15 @@ import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tqdm import tqdm
 
 from .errors import CheckpointError, DownloadError
+from .io.atomic import write_bytes_atomically
+
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable
 
 logger = logging.getLogger(__name__)
 
@@ -46,25 +56,48 @@ _CHUNK = 1 << 20
 _USER_AGENT = "bidastereo (python urllib)"
 
 
+#: The package whose data files are the packaged checkpoints.
+PACKAGED_CHECKPOINTS = "bidastereo.pretrained"
+
+
 @dataclass(frozen=True)
 class PretrainedWeights:
-    """One released checkpoint: where it is published and what it was trained on.
+    """One registered checkpoint: where it is found and what it was trained on.
 
+    A downloaded entry has a ``url`` and is cached under ``filename``. A packaged entry has
+    ``url=None`` and ``packaged``, the name of its file in :data:`PACKAGED_CHECKPOINTS`.
     ``sha256`` is the hex digest to check downloads against. The authors publish none, so the
     built-in entries leave it ``None``; their integrity is then checked by the ``validate``
     function given to :func:`download_checkpoint` (the checkpoint schema validator), and a
     truncated transfer is caught by comparing the bytes received with ``Content-Length``.
+    ``num_parameters`` counts every value of the stored state dict.
     """
 
     name: str
-    url: str
+    url: str | None
     filename: str
     description: str
     sha256: str | None = None
     num_parameters: int = 12_165_345
+    packaged: str | None = None
+
+    def __post_init__(self) -> None:
+        if (self.url is None) == (self.packaged is None):
+            raise ValueError(f"checkpoint entry {self.name!r} needs exactly one of url and packaged")
 
 
 PRETRAINED: dict[str, PretrainedWeights] = {
+    "bidastereo-compact": PretrainedWeights(
+        name="bidastereo-compact",
+        url=None,
+        filename="bidastereo-compact.safetensors",
+        packaged="bidastereo-compact.safetensors",
+        description=(
+            "The compact model trained by this library on synthetic stereo video with DIS optical flow "
+            "(BiDAStereoConfig.compact(), no RAFT weights; runs with flow='dis'). Shipped in the package."
+        ),
+        num_parameters=1_743_856,  # BiDAStereoNet(BiDAStereoConfig.compact()): its whole state dict
+    ),
     "bidastereo-sf": PretrainedWeights(
         name="bidastereo-sf",
         url=f"{_RELEASE}/bidastereo_sf.pth",
@@ -104,6 +137,52 @@ def _entry(name: str) -> PretrainedWeights:
             f"unknown pretrained checkpoint {name!r}; registered names: "
             f"{', '.join(list_pretrained())}"
         ) from None
+
+
+def packaged_root() -> Traversable:
+    """The folder of the packaged checkpoints (inside the installed package, also from a wheel)."""
+    return importlib.resources.files(PACKAGED_CHECKPOINTS)
+
+
+def packaged_checkpoint(
+    name: str,
+    *,
+    validate: Callable[[Path], None] | None = None,
+    cache: str | os.PathLike[str] | None = None,
+) -> Path:
+    """Return the local path of the packaged checkpoint ``name``, with no network access.
+
+    ``validate(path)`` is called on it; a ``CheckpointError`` from it is raised again saying
+    that the packaged file is invalid. Raises ``CheckpointError`` when ``name`` is not a
+    packaged entry or its file is absent from this installation. A package that is not a
+    folder on disk (a zip) has the file copied once into ``cache`` (default :func:`cache_dir`).
+    """
+    entry = _entry(name)
+    if entry.packaged is None:
+        raise CheckpointError(f"checkpoint {name!r} is not packaged with bidastereo; it is downloaded from {entry.url}")
+    resource = packaged_root().joinpath(entry.packaged)
+    if not resource.is_file():
+        raise CheckpointError(
+            f"the packaged checkpoint {name!r} is missing: this installation of bidastereo has no file "
+            f"{resource} (a development checkout before the model was trained, or an incomplete "
+            f"install); install a released bidastereo, or pass the path of a trained .safetensors "
+            f"file instead of the name"
+        )
+    if isinstance(resource, Path):
+        path = resource
+    else:  # not a folder on disk: copy it out once, so that a path outlives this call
+        folder = Path(cache).expanduser() if cache is not None else cache_dir()
+        path = folder / entry.filename
+        data = resource.read_bytes()
+        if not path.is_file() or path.read_bytes() != data:
+            folder.mkdir(parents=True, exist_ok=True)
+            write_bytes_atomically(path, data, overwrite=True)
+    if validate is not None:
+        try:
+            validate(path)
+        except CheckpointError as err:
+            raise CheckpointError(f"the packaged checkpoint {name!r} ({path}) is not valid: {err}") from err
+    return path
 
 
 def _source_url(entry: PretrainedWeights) -> str:
@@ -173,8 +252,11 @@ def download_checkpoint(
     Raises ``CheckpointError`` for an unknown name, and ``DownloadError`` when the file cannot
     be fetched or fails its sha256; the message names the URL and the path at which the file
     can be placed by hand. No file is left under the final name, nor a temporary one, on error.
+    A packaged entry is not downloaded: it is :func:`packaged_checkpoint`'s file.
     """
     entry = _entry(name)
+    if entry.packaged is not None:
+        return packaged_checkpoint(name, validate=validate, cache=cache)
     folder = Path(cache).expanduser() if cache is not None else cache_dir()
     target = folder / entry.filename
     url = _source_url(entry)
@@ -232,10 +314,11 @@ def resolve_checkpoint(
     progress: bool = False,
     timeout: float = 60.0,
 ) -> Path:
-    """Return ``name_or_path`` if it is an existing file, else download it as a registered name.
+    """Return ``name_or_path`` if it is an existing file, else the file of a registered name.
 
-    The keyword arguments are those of :func:`download_checkpoint`; an existing file is
-    returned as is, not validated. Anything else raises ``CheckpointError``.
+    A packaged name gives its file in the package (validated, no network); any other registered
+    name is downloaded. The keyword arguments are those of :func:`download_checkpoint`; an
+    existing file is returned as is, not validated. Anything else raises ``CheckpointError``.
     """
     path = Path(name_or_path).expanduser()
     if path.is_file():

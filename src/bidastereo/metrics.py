@@ -7,14 +7,20 @@ pixels above 0.5, 1, 2 and 3 px. This module computes them for one sequence with
 semantics of the authors' evaluation code, so that a number computed here can be put
 next to a number in the paper, and offers a ``strict`` variant with the usual
 denominators. See ``docs/metrics.md`` for the definitions and the authors' quirk.
+
+For real footage without ground truth it also offers two scores that need only the frames
+(see :func:`flow_consistency` and :func:`photometric_error`): the change of disparity along
+the left view's optical flow, and the left-right photometric error of the disparity.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from typing import TypeAlias
 
+import cv2
 import numpy as np
 import torch
 
@@ -172,6 +178,206 @@ def aggregate_metrics(
     return aggregate
 
 
+# --------------------------------------------------------------------------------- without ground truth
+DEFAULT_MAX_FB_ERROR = 1.0
+"""Absolute part, in pixels, of the forward-backward threshold of :func:`flow_consistency`."""
+
+DEFAULT_RELATIVE_FB_ERROR = 0.05
+"""Part of the forward-backward threshold proportional to the two flows' lengths."""
+
+DIS_MIN_SIDE = 12
+"""OpenCV's DIS needs frames whose height or width is at least this many pixels."""
+
+_LUMA_WEIGHTS = (0.299, 0.587, 0.114)  # ITU-R BT.601, as OpenCV's COLOR_RGB2GRAY
+
+
+@dataclass(frozen=True)
+class PixelScore:
+    """A mean over the pixels where a score without ground truth is defined, and their count.
+
+    ``mean`` is NaN when no pixel could be used; ``pixels_used`` of ``pixels_total`` pixels
+    (or pixel pairs) were. Scores of parts of a video combine exactly with :meth:`pooled`.
+    """
+
+    mean: float
+    pixels_used: int
+    pixels_total: int
+
+    @property
+    def used_fraction(self) -> float:
+        """``pixels_used / pixels_total`` (NaN for no pixel at all)."""
+        return self.pixels_used / self.pixels_total if self.pixels_total else math.nan
+
+    @classmethod
+    def pooled(cls, scores: Sequence[PixelScore]) -> PixelScore:
+        """The mean over every pixel used by any of ``scores``, e.g. the frame pairs of a video."""
+        used = sum(score.pixels_used for score in scores)
+        total = sum(score.pixels_total for score in scores)
+        error_sum = sum(score.mean * score.pixels_used for score in scores if score.pixels_used)
+        return cls(error_sum / used if used else math.nan, used, total)
+
+
+def flow_consistency(
+    disparity: ArrayLike,
+    flow_to_next: ArrayLike,
+    flow_to_previous: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+    max_fb_error: float = DEFAULT_MAX_FB_ERROR,
+    relative_fb_error: float = DEFAULT_RELATIVE_FB_ERROR,
+) -> PixelScore:
+    """Mean change of disparity along the optical flow: a temporal-consistency score without ground truth.
+
+    The score is the mean of ``|d[t+1](x + f_t(x)) - d[t](x)|`` in pixels over every pair of
+    consecutive frames and every pixel ``x`` whose flow is trustworthy: ``x + f_t(x)`` lies
+    inside the frame and the flows agree, ``|f_t(x) + b_t(x + f_t(x))| < max_fb_error +
+    relative_fb_error * (|f_t(x)| + |b_t(x + f_t(x))|)`` (forward-backward check). ``d[t+1]``
+    and ``b_t`` are sampled bilinearly.
+
+    ``disparity`` is ``[T, H, W]`` (or ``[T, 1, H, W]``), ``T >= 2``, the LEFT view's. The flows
+    are ``[T - 1, 2, H, W]``, full resolution, in pixels, channels ``(x, y)``, of the left view:
+    ``flow_to_next[t]`` maps frame ``t`` onto ``t + 1`` (``frame[t](x) ~ frame[t+1](x + f)``)
+    and ``flow_to_previous[t]`` maps ``t + 1`` back onto ``t``. (The flow backends of
+    :mod:`bidastereo.flow` name these the other way round and work at 1/4 resolution.) The
+    flow must be the left view's because the disparity at left pixel ``x`` belongs to the scene
+    point that the left view's flow carries to ``x + f(x)``; the right view's flow at ``x``
+    follows the point seen there in the right image, shown at ``x + d`` in the left one, and so
+    would compare disparities of different points.
+    :func:`dis_flows` computes suitable flows, :func:`flow_consistency_from_frames` does both.
+
+    A scene moving in depth changes its disparity legitimately, so the score is for comparing
+    methods on the same footage, not an error. ``mask`` (``[T, H, W]``, boolean or numeric
+    ``> 0.5``) restricts the score to pixels where the disparity is defined in both frames
+    (``mask[t]`` at ``x`` and ``mask[t+1]`` at the nearest pixel to ``x + f``), e.g. where a
+    semi-dense method gives a value. Computed in float64 on the CPU.
+    Raises :class:`ShapeError` for mismatched shapes, :class:`InputError` for ``T < 2``,
+    non-finite values or bad thresholds.
+    """
+    maps = _as_frames(disparity, "disparity")
+    _check_finite(maps, "disparity")
+    if maps.shape[0] < 2:
+        raise InputError(f"disparity has {maps.shape[0]} frame; the consistency score needs at least 2 frames")
+    expected = (maps.shape[0] - 1, 2, *maps.shape[1:])
+    forward = _as_flows(flow_to_next, "flow_to_next", expected, tuple(disparity.shape))
+    backward = _as_flows(flow_to_previous, "flow_to_previous", expected, tuple(disparity.shape))
+    thresholds = (max_fb_error, relative_fb_error)
+    if not all(math.isfinite(value) and value >= 0 for value in thresholds):
+        raise InputError(
+            f"max_fb_error and relative_fb_error must be finite and >= 0, got {max_fb_error} and {relative_fb_error}"
+        )
+    masks = _consistency_mask(mask, maps.shape, tuple(disparity.shape))
+    return PixelScore.pooled(
+        [
+            _pair_consistency(
+                maps[t], maps[t + 1], forward[t], backward[t], max_fb_error, relative_fb_error,
+                None if masks is None else masks[t : t + 2],
+            )
+            for t in range(maps.shape[0] - 1)
+        ]
+    )
+
+
+def _consistency_mask(mask: ArrayLike | None, shape: torch.Size, given: tuple[int, ...]) -> torch.Tensor | None:
+    if mask is None:
+        return None
+    masks = _as_mask(mask)
+    if masks.shape != shape:
+        raise ShapeError(f"mask has shape {tuple(mask.shape)} but disparity has shape {given}")
+    return masks
+
+
+def dis_flows(frames: ArrayLike) -> tuple[torch.Tensor, torch.Tensor]:
+    """Full-resolution optical flows of consecutive frames by OpenCV's DIS (preset "medium").
+
+    ``frames`` are one view's ``[T, H, W, 3]`` RGB (uint8, or floats in ``[0, 255]``) or
+    ``[T, H, W]`` grey images, converted to grey uint8 (BT.601 luma) for DIS. Returns
+    ``(flow_to_next, flow_to_previous)``, float32 CPU tensors ``[T - 1, 2, H, W]`` in pixels,
+    channels ``(x, y)``, in the convention of :func:`flow_consistency`: OpenCV's
+    ``calc(prev, next)`` gives ``f`` with ``prev(x) ~ next(x + f)``, so ``flow_to_next[t] =
+    calc(frame[t], frame[t+1])`` and ``flow_to_previous[t] = calc(frame[t+1], frame[t])``.
+    """
+    grey = _grey_frames(frames, "frames")
+    flow_to_next, flow_to_previous = zip(*_dis_pairs(grey, frames.shape[0]))
+    return torch.stack(flow_to_next), torch.stack(flow_to_previous)
+
+
+def flow_consistency_from_frames(
+    frames: ArrayLike,
+    disparity: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+    max_fb_error: float = DEFAULT_MAX_FB_ERROR,
+    relative_fb_error: float = DEFAULT_RELATIVE_FB_ERROR,
+) -> PixelScore:
+    """:func:`flow_consistency` of ``disparity`` with the DIS flows of ``frames`` (:func:`dis_flows`): one call.
+
+    ``frames`` are the left view's ``[T, H, W, 3]`` RGB or ``[T, H, W]`` grey frames, the
+    frames the disparity belongs to; ``disparity`` is ``[T, H, W]``. Flows are computed one
+    pair at a time, so only one pair's flows are ever in memory.
+    """
+    maps = _as_frames(disparity, "disparity")
+    _check_finite(maps, "disparity")
+    if maps.shape[0] < 2:
+        raise InputError(f"disparity has {maps.shape[0]} frame; the consistency score needs at least 2 frames")
+    other = f"disparity has shape {tuple(disparity.shape)}"
+    grey = _grey_frames(frames, "frames", expected=tuple(maps.shape), other=other)
+    thresholds = {"max_fb_error": max_fb_error, "relative_fb_error": relative_fb_error}
+    masks = _consistency_mask(mask, maps.shape, tuple(disparity.shape))
+    return PixelScore.pooled(
+        [
+            flow_consistency(
+                maps[t : t + 2], flow_to_next[None], flow_to_previous[None],
+                mask=None if masks is None else masks[t : t + 2], **thresholds,
+            )
+            for t, (flow_to_next, flow_to_previous) in enumerate(_dis_pairs(grey, maps.shape[0]))
+        ]
+    )
+
+
+def photometric_error(
+    left: ArrayLike, right: ArrayLike, disparity: ArrayLike, mask: ArrayLike | None = None
+) -> PixelScore:
+    """Mean absolute difference, in grey levels, of the left view and the right view warped by ``disparity``.
+
+    A correct left disparity ``d`` maps each left pixel ``(x, y)`` onto the right view at
+    ``(x - d(x, y), y)``, so ``right(x - d, y)`` (bilinear) should look like ``left(x, y)``.
+    The score is ``|right(x - d, y) - left(x, y)|`` averaged over the three RGB channels and
+    over the pixels whose sample lies inside the right image (``0 <= x - d <= W - 1``) and, if
+    given, where ``mask`` is true (boolean, or numeric ``> 0.5``). It ignores occlusions and
+    non-Lambertian surfaces, so like :func:`flow_consistency` it compares methods on the same
+    footage rather than measuring an error.
+
+    ``left`` and ``right`` are ``[T, H, W, 3]`` RGB, uint8 or floats in ``[0, 255]``;
+    ``disparity`` and ``mask`` are ``[T, H, W]`` (or ``[T, 1, H, W]``). Computed frame by frame
+    in float64 on the CPU. Raises :class:`ShapeError` for mismatched shapes and
+    :class:`InputError` for non-finite values.
+    """
+    maps = _as_frames(disparity, "disparity")
+    _check_finite(maps, "disparity")
+    for images, name in ((left, "left"), (right, "right")):
+        _check_images(images, name, tuple(maps.shape), f"disparity has shape {tuple(disparity.shape)}")
+    masks = None
+    if mask is not None:
+        masks = _as_mask(mask)
+        if masks.shape != maps.shape:
+            raise ShapeError(
+                f"mask has shape {tuple(mask.shape)} but disparity has shape {tuple(disparity.shape)}"
+            )
+    width = maps.shape[2]
+    grid = _pixel_grid(*maps.shape[1:])
+    scores = []
+    for t in range(maps.shape[0]):
+        left_image = _image(left, t, "left")
+        right_image = _image(right, t, "right")
+        source = torch.stack((grid[0] - maps[t], grid[1]))
+        used = (source[0] >= 0) & (source[0] <= width - 1)
+        if masks is not None:
+            used &= masks[t]
+        difference = (_bilinear(right_image, source) - left_image).abs().mean(dim=0)[used]
+        scores.append(PixelScore(float(difference.mean()) if used.any() else math.nan, int(used.sum()), used.numel()))
+    return PixelScore.pooled(scores)
+
+
 def _summarise(kind: str, errors: torch.Tensor, *, strict: bool) -> dict[str, float]:
     """Mean and bad-pixel percentages of a 1-D tensor of per-pixel errors."""
     names = [metric_name(kind, threshold) for threshold in (None, *BAD_PIXEL_THRESHOLDS)]
@@ -233,3 +439,129 @@ def _to_tensor(array: ArrayLike, name: str, *, allow_bool: bool) -> torch.Tensor
     raise InputError(
         f"{name} must be a torch.Tensor or numpy.ndarray, got {type(array).__name__}"
     )
+
+
+def _check_finite(values: torch.Tensor, name: str) -> None:
+    """Raise :class:`InputError` if ``values`` holds NaN or infinite numbers."""
+    count = int((~torch.isfinite(values)).sum())
+    if count:
+        raise InputError(f"{name} contains {count} NaN or infinite values; it must be finite everywhere")
+
+
+def _as_flows(flows: ArrayLike, name: str, expected: tuple[int, ...], disparity_shape: tuple[int, ...]) -> torch.Tensor:
+    """Finite float64 flows ``[T - 1, 2, H, W]`` matching the disparity maps."""
+    tensor = _to_tensor(flows, name, allow_bool=False).to(torch.float64)
+    if tuple(tensor.shape) != expected:
+        raise ShapeError(
+            f"{name} has shape {tuple(flows.shape)} but disparity of shape {disparity_shape} needs "
+            f"{list(expected)} ([T - 1, 2, H, W]: full-resolution flows in pixels, channels (x, y))"
+        )
+    _check_finite(tensor, name)
+    return tensor
+
+
+def _pair_consistency(
+    disparity: torch.Tensor,
+    next_disparity: torch.Tensor,
+    forward: torch.Tensor,
+    backward: torch.Tensor,
+    max_fb_error: float,
+    relative_fb_error: float,
+    masks: torch.Tensor | None = None,
+) -> PixelScore:
+    """:func:`flow_consistency` of one pair: ``[H, W]`` maps, ``[2, H, W]`` flows, ``[2, H, W]`` masks."""
+    height, width = disparity.shape
+    target = _pixel_grid(height, width) + forward
+    inside = (target[0] >= 0) & (target[0] <= width - 1) & (target[1] >= 0) & (target[1] <= height - 1)
+    backward_there = _bilinear(backward, target)
+    fb_error = (forward + backward_there).norm(dim=0)
+    limit = max_fb_error + relative_fb_error * (forward.norm(dim=0) + backward_there.norm(dim=0))
+    used = inside & (fb_error < limit)
+    if masks is not None:
+        nearest_x = target[0].round().clamp(0, width - 1).long()
+        nearest_y = target[1].round().clamp(0, height - 1).long()
+        used &= masks[0] & masks[1][nearest_y, nearest_x]
+    change = (_bilinear(next_disparity[None], target)[0] - disparity).abs()[used]
+    return PixelScore(float(change.mean()) if used.any() else math.nan, int(used.sum()), used.numel())
+
+
+def _pixel_grid(height: int, width: int) -> torch.Tensor:
+    """Float64 pixel coordinates ``[2, H, W]``: channel 0 is x (column), channel 1 is y (row)."""
+    ys, xs = torch.meshgrid(
+        torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64), indexing="ij"
+    )
+    return torch.stack((xs, ys))
+
+
+def _bilinear(image: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    """Sample ``image [C, H, W]`` at pixel coordinates ``coords [2, H', W']`` (x, y) -> ``[C, H', W']``.
+
+    Coordinates are clamped to the image (callers exclude samples outside it). Written as
+    ``a + w * (b - a)`` so that a constant image or an integer position gives exact values.
+    """
+    height, width = image.shape[-2:]
+    x = coords[0].clamp(0, width - 1)
+    y = coords[1].clamp(0, height - 1)
+    x0, y0 = x.floor(), y.floor()
+    wx, wy = x - x0, y - y0
+    x0, y0 = x0.long(), y0.long()
+    x1, y1 = (x0 + 1).clamp(max=width - 1), (y0 + 1).clamp(max=height - 1)
+    top = image[:, y0, x0] + wx * (image[:, y0, x1] - image[:, y0, x0])
+    bottom = image[:, y1, x0] + wx * (image[:, y1, x1] - image[:, y1, x0])
+    return top + wy * (bottom - top)
+
+
+def _dis_pairs(grey: Callable[[int], np.ndarray], count: int) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """``(flow_to_next, flow_to_previous)``, float32 ``[2, H, W]``, of each consecutive pair of grey frames."""
+    estimator = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    previous = grey(0)
+    for index in range(1, count):
+        current = grey(index)
+        flows = (estimator.calc(previous, current, None), estimator.calc(current, previous, None))
+        yield tuple(torch.from_numpy(flow).permute(2, 0, 1).contiguous() for flow in flows)
+        previous = current
+
+
+def _check_images(images: ArrayLike, name: str, expected: tuple[int, int, int], other: str) -> None:
+    """``images`` must be real ``[T, H, W, 3]`` frames of the ``expected`` ``(T, H, W)``."""
+    if not isinstance(images, (np.ndarray, torch.Tensor)):
+        raise InputError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(images).__name__}")
+    shape = tuple(images.shape)
+    if len(shape) != 4 or shape[3] != 3:
+        hint = " (a [T, 3, H, W] tensor needs .permute(0, 2, 3, 1))" if len(shape) == 4 and shape[1] == 3 else ""
+        raise ShapeError(f"{name} has shape {shape}; expected RGB frames [T, H, W, 3]{hint}")
+    if shape[:3] != expected:
+        raise ShapeError(f"{name} has shape {shape} but {other}; they must describe the same frames")
+
+
+def _image(images: ArrayLike, index: int, name: str) -> torch.Tensor:
+    """Frame ``index`` of ``[T, H, W, 3]`` frames as a finite float64 ``[3, H, W]`` tensor."""
+    image = _to_tensor(images[index], name, allow_bool=False).to(torch.float64).permute(2, 0, 1)
+    _check_finite(image, f"{name} frame {index}")
+    return image
+
+
+def _grey_frames(
+    frames: ArrayLike, name: str, *, expected: tuple[int, ...] | None = None, other: str = ""
+) -> Callable[[int], np.ndarray]:
+    """Check one view's ``[T, H, W, 3]`` RGB or ``[T, H, W]`` grey frames; return ``t -> grey uint8 [H, W]``."""
+    if not isinstance(frames, (np.ndarray, torch.Tensor)):
+        raise InputError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(frames).__name__}")
+    shape = tuple(frames.shape)
+    if not (len(shape) == 3 or (len(shape) == 4 and shape[3] == 3)):
+        raise ShapeError(f"{name} has shape {shape}; expected RGB [T, H, W, 3] or grey [T, H, W] frames")
+    if expected is not None and shape[:3] != expected:
+        raise ShapeError(f"{name} has shape {shape} but {other}; they must describe the same frames")
+    if shape[0] < 2:
+        raise InputError(f"{name} has {shape[0]} frame; optical flow needs at least 2 frames")
+    if max(shape[1:3]) < DIS_MIN_SIDE:
+        raise ShapeError(f"{name} are {shape[1]}x{shape[2]} (HxW); DIS needs a side of {DIS_MIN_SIDE} px or more")
+
+    def grey(index: int) -> np.ndarray:
+        image = _to_tensor(frames[index], name, allow_bool=False).to(torch.float64)
+        _check_finite(image, f"{name} frame {index}")
+        if image.dim() == 3:
+            image = image @ torch.tensor(_LUMA_WEIGHTS, dtype=torch.float64)
+        return np.ascontiguousarray(image.round().clamp(0, 255).numpy().astype(np.uint8))
+
+    return grey

@@ -5,6 +5,10 @@ Example::
     model = StereoVideoModel.from_pretrained("bidastereo-sf-dr")   # or a path to a .pth/.safetensors
     result = model.predict(left, right)                            # [T, 3, H, W] / [T, H, W, 3] RGB
     result.disparity                                               # [T, H, W] float32, pixels
+
+Settings a call leaves ``None`` take the checkpoint's recommendation (checkpoints trained by
+this library carry one, see :func:`bidastereo.weights.save_trained_weights`), else the
+defaults of :data:`DEFAULT_SETTINGS`; :func:`resolve_settings` is that rule.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import torch
 from torch import Tensor
 
 from .config import BiDAStereoConfig
-from .errors import InputError
+from .errors import CheckpointError, InputError
 from .flow import FlowBackend, create_flow_backend
 from .hub import resolve_checkpoint
 from .inputs import known_length, stereo_pairs
@@ -29,11 +33,64 @@ from .ops import Padding
 from .schedule import Schedule, make_schedule
 from .streaming import WindowOptions, run_schedule
 from .typing import Disparity, DisparityVideo, FramePairs, Video
-from .weights import load_into, read_checkpoint
+from .weights import RAFT_PREFIX, TrainedMetadata, load_into, read_checkpoint_with_metadata, recommended_problems
 
 logger = logging.getLogger(__name__)
 
 ProgressCallback = Callable[[int, "int | None"], None]
+
+#: The values of settings that neither the call nor the checkpoint gives. ``overlap``: None is
+#: ``max(1, window // 5)``. ``carry_state`` is off: independent windows, which is what the released
+#: and the compact checkpoints were trained for (docs/quality.md).
+DEFAULT_SETTINGS: Mapping[str, object] = {
+    "iters": 20, "window": 20, "overlap": None, "carry_state": False, "schedule": "stream",
+}
+
+
+def resolve_settings(
+    recommended: Mapping[str, object],
+    *,
+    iters: int | None = None,
+    window: int | None = None,
+    overlap: int | None = None,
+    carry_state: bool | None = None,
+    schedule: str | None = None,
+) -> dict[str, object]:
+    """The settings a call uses: each one given (not None), else recommended, else the default.
+
+    A recommendation is used only where it is valid with the call's other settings, so that a
+    caller's own ``window`` or ``schedule`` never meets an error about a value they did not give:
+    the recommended ``overlap`` only with ``"stream"`` and when it is smaller than the window;
+    ``carry_state=True`` only with ``"stream"``; the recommended ``window`` with ``"official"``
+    only when it is even (the authors' ``kernel_size``). Values are not validated here.
+    """
+
+    def chosen(name: str, given: object) -> object:
+        if given is not None:
+            return given
+        value = recommended.get(name)
+        return DEFAULT_SETTINGS[name] if value is None else value
+
+    def is_integer(value: object) -> bool:
+        return isinstance(value, int) and not isinstance(value, bool)
+
+    schedule = chosen("schedule", schedule)
+    if window is None:
+        window = chosen("window", None)
+        if schedule == "official" and is_integer(window) and (window < 2 or window % 2):
+            window = DEFAULT_SETTINGS["window"]
+    stream = schedule == "stream"
+    if overlap is None and stream:
+        suggested = recommended.get("overlap")
+        if is_integer(suggested) and is_integer(window) and suggested < window:
+            overlap = suggested
+    if carry_state is None and stream:
+        carry_state = recommended.get("carry_state")
+    return {
+        "iters": chosen("iters", iters), "window": window, "overlap": overlap,
+        "carry_state": False if carry_state is None else carry_state,
+        "schedule": schedule,
+    }
 
 
 @dataclass(frozen=True)
@@ -98,6 +155,11 @@ class StereoVideoModel:
 
     Build it with :meth:`from_pretrained` (a checkpoint path or a registered name) or
     :meth:`from_state_dict`. It holds no per-video state: one model serves many streams.
+    ``raft=None`` (a checkpoint without RAFT weights) needs another flow backend than ``"raft"``.
+    ``recommended``: inference settings that :meth:`predict` and :meth:`stream` use where the
+    call gives none (keys among ``iters``, ``window``, ``overlap``, ``carry_state``,
+    ``schedule``); ``metadata``: what the checkpoint says about itself. Both are ``{}`` for the
+    authors' checkpoints.
     """
 
     def __init__(
@@ -107,7 +169,14 @@ class StereoVideoModel:
         *,
         flow: str | FlowBackend = "raft",
         device: torch.device | str | None = None,
+        recommended: Mapping[str, object] | None = None,
+        metadata: Mapping[str, object] | None = None,
     ) -> None:
+        problems = recommended_problems(recommended or {})
+        if problems:
+            raise InputError("invalid recommended settings: " + "; ".join(problems))
+        self.recommended: dict[str, object] = dict(recommended or {})
+        self.metadata: dict[str, object] = dict(metadata or {})
         self.device = resolve_device(device)
         self.network = network.to(self.device).eval()
         self.raft = raft.to(self.device).eval() if raft is not None else None
@@ -139,36 +208,71 @@ class StereoVideoModel:
         cls,
         name_or_path: str | os.PathLike[str],
         *,
-        flow: str | FlowBackend = "raft",
+        flow: str | FlowBackend | None = None,
         device: torch.device | str | None = None,
         config: BiDAStereoConfig | None = None,
         progress: bool = False,
     ) -> StereoVideoModel:
         """Load a checkpoint file (``.pth``, ``.pt``, ``.safetensors``) or a registered name.
 
-        Names (``bidastereo-sf``, ``bidastereo-sf-dr``; see :mod:`bidastereo.hub`) are downloaded
-        once into the cache directory (``$BIDASTEREO_CACHE``) and checked before use.
+        ``bidastereo-compact`` ships in the package (no network); the authors' names
+        (``bidastereo-sf``, ``bidastereo-sf-dr``; see :mod:`bidastereo.hub`) are downloaded once
+        into the cache directory (``$BIDASTEREO_CACHE``) and checked before use.
+
+        A checkpoint trained by this library (:func:`bidastereo.weights.save_trained_weights`)
+        brings its own config (a different ``config`` given here is a ``CheckpointError``), its
+        flow backend (the default of ``flow``), its recommended settings and its metadata, and
+        has no RAFT. Any other checkpoint is the authors' layout: ``config`` defaults to
+        ``BiDAStereoConfig()`` and ``flow`` to ``"raft"``.
         """
-        config = config or BiDAStereoConfig()
-        network, raft = BiDAStereoNet(config), RAFT(config.raft)
-        loaded = False  # whether the file the hub returns is the one last loaded without error
+        built: dict[tuple[BiDAStereoConfig, bool], tuple[BiDAStereoNet, RAFT | None]] = {}
+        loaded: tuple[BiDAStereoNet, RAFT | None, TrainedMetadata | None] | None = None  # the file last loaded
 
         def load(path: os.PathLike[str]) -> None:
             # The hub's check of a downloaded or cached file is the load itself: read once, build once.
             nonlocal loaded
-            loaded = False
-            load_into({"raft": raft, "stereo": network}, read_checkpoint(path), f"checkpoint {str(path)!r}")
-            loaded = True
+            loaded = None
+            source = f"checkpoint {str(path)!r}"
+            state, trained = read_checkpoint_with_metadata(path)
+            if trained is None:
+                wanted, with_raft = config or BiDAStereoConfig(), True
+            else:
+                if config is not None and config != trained.config:
+                    raise CheckpointError(
+                        f"{source} holds a network of another configuration than the config given "
+                        f"({_config_differences(trained.config, config)}); leave config=None to use the file's"
+                    )
+                wanted, with_raft = trained.config, any(key.startswith(RAFT_PREFIX) for key in state)
+            if (wanted, with_raft) not in built:
+                built[wanted, with_raft] = BiDAStereoNet(wanted), RAFT(wanted.raft) if with_raft else None
+            network, raft = built[wanted, with_raft]
+            load_into({"stereo": network} | ({"raft": raft} if raft is not None else {}), state, source)
+            loaded = network, raft, trained
 
         path = resolve_checkpoint(name_or_path, validate=load, progress=progress)
-        if not loaded:  # a path given by the user is not checked by the hub
+        if loaded is None:  # a path given by the user is not checked by the hub
             load(path)
-        return cls(network, raft, flow=flow, device=device)
+        network, raft, trained = loaded
+        if trained is None:
+            return cls(network, raft, flow="raft" if flow is None else flow, device=device)
+        return cls(
+            network,
+            raft,
+            flow=trained.flow if flow is None else flow,
+            device=device,
+            recommended=trained.recommended,
+            metadata=trained.metadata,
+        )
 
     def _flow_backend(self, flow: str | FlowBackend) -> FlowBackend:
         if isinstance(flow, FlowBackend):
             return flow.to(self.device)
         if isinstance(flow, str):
+            if flow == "raft" and self.raft is None:
+                raise InputError(
+                    "this checkpoint has no RAFT weights (raft.model.*), so flow='raft' cannot run; "
+                    "use flow='dis' or your own FlowBackend"
+                )
             return create_flow_backend(flow, raft=self.raft, device=self.device).to(self.device)
         raise InputError(f"flow must be a backend name or a FlowBackend instance, got {type(flow).__name__}")
 
@@ -178,11 +282,11 @@ class StereoVideoModel:
         left: Video | FramePairs,
         right: Video | None = None,
         *,
-        iters: int = 20,
-        window: int = 20,
+        iters: int | None = None,
+        window: int | None = None,
         overlap: int | None = None,
         carry_state: bool | None = None,
-        schedule: str = "stream",
+        schedule: str | None = None,
         flow: str | FlowBackend | None = None,
         progress: bool | ProgressCallback | None = None,
     ) -> Iterator[tuple[int, Disparity]]:
@@ -194,7 +298,8 @@ class StereoVideoModel:
         :mod:`bidastereo.io` reader).
         Holds about one window of frames, so the input may be unbounded. Outputs lag the input
         by up to ``schedule.latency`` frames (bidirectional alignment needs future frames).
-        Settings are checked before any frame is read; see :meth:`predict` for their meaning.
+        Settings are checked before any frame is read; see :meth:`predict` for their meaning
+        and defaults (those left ``None`` take the checkpoint's recommendation).
         """
         plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow)
         return self._stream(left, right, plan, options, backend, progress)
@@ -231,23 +336,29 @@ class StereoVideoModel:
         left: Video | FramePairs,
         right: Video | None = None,
         *,
-        iters: int = 20,
-        window: int = 20,
+        iters: int | None = None,
+        window: int | None = None,
         overlap: int | None = None,
         carry_state: bool | None = None,
-        schedule: str = "stream",
+        schedule: str | None = None,
         flow: str | FlowBackend | None = None,
         progress: bool | ProgressCallback | None = None,
     ) -> DisparityResult:
         """Disparity of every frame of a stereo video, ``result.disparity`` ``[T, H, W]``.
 
-        * ``iters``: refinement iterations at 1/4 resolution (even, >= 2; half as many at 1/8 and 1/16).
-        * ``window``: frames processed jointly. ``overlap``: frames consecutive windows share
-          (``"stream"`` only; default ``max(1, window // 5)``).
+        Each of ``iters``, ``window``, ``overlap``, ``carry_state`` and ``schedule`` left ``None``
+        takes the checkpoint's recommendation (:attr:`recommended`, where valid with the other
+        settings; see :func:`resolve_settings`), else the default below. ``result.settings``
+        reports the values used.
+
+        * ``iters``: refinement iterations at 1/4 resolution (even, >= 2; half as many at 1/8 and
+          1/16; default 20).
+        * ``window``: frames processed jointly (default 20). ``overlap``: frames consecutive
+          windows share (``"stream"`` only; default ``max(1, window // 5)``).
         * ``carry_state``: start shared frames from the previous window's motion state
-          (default: on for ``"stream"``; ``"official"`` windows are always independent).
-        * ``schedule``: ``"stream"`` (overlapping windows, shared work) or ``"official"`` (the
-          authors' windowing exactly, ``window`` being their ``kernel_size``).
+          (``"stream"`` only; default off, as the checkpoints were trained: docs/streaming.md).
+        * ``schedule``: ``"stream"`` (overlapping windows, shared work; the default) or
+          ``"official"`` (the authors' windowing exactly, ``window`` being their ``kernel_size``).
         * ``flow``: a backend name or instance for this call (default: the model's).
         * ``progress``: ``True`` for a tqdm bar, or a callable ``(frames_done, total_or_None)``.
         """
@@ -256,7 +367,7 @@ class StereoVideoModel:
         frames = [disparity for _, disparity in self._stream(left, right, plan, options, backend, progress)]
         elapsed = time.perf_counter() - start
         settings = {
-            "iters": iters,
+            "iters": options.iters,
             "window": plan.window_size,
             "overlap": getattr(plan, "overlap", None),
             "carry_state": options.carry_state,
@@ -268,14 +379,21 @@ class StereoVideoModel:
 
     def _settings(
         self,
-        iters: int,
-        window: int,
+        iters: int | None,
+        window: int | None,
         overlap: int | None,
         carry_state: bool | None,
-        schedule: str,
+        schedule: str | None,
         flow: str | FlowBackend | None,
     ) -> tuple[Schedule, WindowOptions, FlowBackend]:
-        """Validate every option before any work; one clear error for the first bad one."""
+        """Fill in the settings not given, then validate every one before any work.
+
+        One clear error for the first bad one."""
+        chosen = resolve_settings(
+            self.recommended, iters=iters, window=window, overlap=overlap, carry_state=carry_state, schedule=schedule
+        )
+        iters, window, overlap = chosen["iters"], chosen["window"], chosen["overlap"]
+        carry_state, schedule = chosen["carry_state"], chosen["schedule"]
         given = iters
         try:
             iters = operator.index(iters) if not isinstance(iters, bool) else None
@@ -289,9 +407,27 @@ class StereoVideoModel:
         stream = plan.name == "stream"
         if carry_state and not stream:
             raise InputError("carry_state=True needs schedule='stream': the official schedule's windows are independent")
-        options = WindowOptions(iters, share_between_windows=stream, carry_state=stream if carry_state is None else carry_state)
+        options = WindowOptions(iters, share_between_windows=stream, carry_state=bool(carry_state))
         backend = self.flow if flow is None else self._flow_backend(flow)
         return plan, options, backend
+
+
+def _config_differences(found: BiDAStereoConfig, given: BiDAStereoConfig, limit: int = 4) -> str:
+    """``"stereo.hidden_dim: 64 in the file, 128 given; ..."``: where two configs differ."""
+
+    def flat(data: Mapping[str, object], prefix: str = "") -> dict[str, object]:
+        items: dict[str, object] = {}
+        for key, value in data.items():
+            if isinstance(value, Mapping):
+                items |= flat(value, f"{prefix}{key}.")
+            else:
+                items[prefix + key] = value
+        return items
+
+    ours, theirs = flat(found.to_dict()), flat(given.to_dict())
+    different = [key for key in ours if ours[key] != theirs.get(key)]
+    shown = "; ".join(f"{key}: {ours[key]!r} in the file, {theirs.get(key)!r} given" for key in different[:limit])
+    return shown + (f"; and {len(different) - limit} more" if len(different) > limit else "")
 
 
 def _progress_reporter(progress: bool | ProgressCallback | None, total: int | None) -> Callable[[int | None], None]:

@@ -4,29 +4,66 @@ A checkpoint is one state dict with keys ``raft.model.*`` (the RAFT flow network
 stereo network's ``fnet.*`` / ``update_block.*``. :data:`CHECKPOINT_PARTS` is the one mapping
 table between that layout and this library's modules; every other key name is the module
 tree's own, and loading is strict.
+
+Networks trained by this library are saved by :func:`save_trained_weights` as ``.safetensors``
+files of the ``bidastereo-trained`` format: the stereo network only (same key layout, no
+``raft.model.*``), and string metadata in the safetensors header that
+:func:`read_trained_metadata` reads back:
+
+``format``          ``"bidastereo-trained"``
+``format_version``  ``"1"``
+``config``          JSON of ``BiDAStereoConfig.to_dict()``: the architecture to build
+``flow``            the flow backend the network was trained with (the model's default)
+``recommended``     JSON object of inference settings (keys among :data:`RECOMMENDED_KEYS`)
+``metadata``        JSON object, free-form: recipe, steps, data, measured quality
 """
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import warnings
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save
 from torch import Tensor, nn
 
-from .errors import CheckpointError
+from .config import BiDAStereoConfig
+from .errors import CheckpointError, InputError
 from .io.atomic import check_output_path, write_bytes_atomically
+
+if TYPE_CHECKING:
+    from .network import BiDAStereoNet
 
 #: Checkpoint key prefix -> the part of the model it belongs to (the rest of the key is the
 #: part's own ``state_dict`` key). The empty prefix takes every key no other prefix claims.
 CHECKPOINT_PARTS: dict[str, str] = {"raft.model.": "raft", "": "stereo"}
 
 SAFETENSORS_SUFFIXES = (".safetensors",)
+
+#: The key prefix of the RAFT weights; a trained checkpoint has none.
+RAFT_PREFIX = next(prefix for prefix, part in CHECKPOINT_PARTS.items() if part == "raft")
+
+TRAINED_FORMAT = "bidastereo-trained"
+TRAINED_FORMAT_VERSION = "1"
+#: The inference settings a trained checkpoint may recommend (``StereoVideoModel.predict``'s options).
+RECOMMENDED_KEYS = ("iters", "window", "overlap", "carry_state", "schedule")
+
+
+@dataclass(frozen=True)
+class TrainedMetadata:
+    """The header of a ``bidastereo-trained`` checkpoint (see the module docstring)."""
+
+    config: BiDAStereoConfig  # the architecture of the stored network
+    flow: str  # the flow backend it was trained with
+    recommended: dict[str, object]  # inference settings, keys among RECOMMENDED_KEYS
+    metadata: dict[str, object]  # free-form: recipe, steps, data, measured quality
 
 
 def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Tensor]:
@@ -35,12 +72,54 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Tensor]:
     Accepts the state dict itself or ``{"model": state_dict}``, with or without ``module.``
     prefixes. Pickles are read with ``weights_only=True``: no pickled code is executed.
     """
+    return _read(Path(path))[0]
+
+
+def read_checkpoint_with_metadata(path: str | os.PathLike[str]) -> tuple[dict[str, Tensor], TrainedMetadata | None]:
+    """:func:`read_checkpoint` and :func:`read_trained_metadata` of one file, read once."""
     path = Path(path)
+    state, header = _read(path)
+    return state, _trained_metadata(header, path)
+
+
+def read_trained_metadata(path: str | os.PathLike[str]) -> TrainedMetadata | None:
+    """The metadata of a checkpoint saved by :func:`save_trained_weights`; ``None`` for any other.
+
+    Reads the safetensors header only, not the tensors. Other checkpoints (the authors' ``.pth``
+    files, plain or converted ``.safetensors``) give ``None``. A file of this format whose
+    metadata is corrupt, or of an unknown ``format_version``, raises one :class:`CheckpointError`
+    naming the file and the field.
+    """
+    path = Path(path)
+    _check_is_file(path)
+    if not _is_safetensors(path):
+        return None
+    try:
+        with safe_open(str(path), framework="pt") as file:
+            header = file.metadata()
+    except (SafetensorError, OSError, ValueError) as error:
+        raise CheckpointError(f"{str(path)!r} is not a readable safetensors file: {error}") from None
+    return _trained_metadata(header, path)
+
+
+def _check_is_file(path: Path) -> None:
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist or is not a file")
-    if path.suffix.lower() in SAFETENSORS_SUFFIXES or _looks_like_safetensors(path):
+
+
+def _is_safetensors(path: Path) -> bool:
+    return path.suffix.lower() in SAFETENSORS_SUFFIXES or _looks_like_safetensors(path)
+
+
+def _read(path: Path) -> tuple[dict[str, Tensor], dict[str, str] | None]:
+    """The flat state dict of a checkpoint, and its safetensors header metadata (``None`` for pickles)."""
+    _check_is_file(path)
+    header: dict[str, str] | None = None
+    if _is_safetensors(path):
         try:
-            state = load_file(str(path))
+            with safe_open(str(path), framework="pt") as file:
+                header = file.metadata()
+                state = {key: file.get_tensor(key) for key in file.keys()}
         except (SafetensorError, OSError, ValueError) as error:
             raise CheckpointError(f"{str(path)!r} is not a readable safetensors file: {error}") from None
     else:
@@ -54,7 +133,94 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Tensor]:
                 f"{str(path)!r} is not a PyTorch checkpoint that can be loaded safely: it {kind} "
                 f"({type(error).__name__}); only state dicts of tensors are accepted"
             ) from None
-    return _as_state_dict(state, path)
+    return _as_state_dict(state, path), header
+
+
+def _trained_metadata(header: Mapping[str, str] | None, path: Path) -> TrainedMetadata | None:
+    """Parse a safetensors header of the ``bidastereo-trained`` format; ``None`` for other files."""
+    if not header or header.get("format") != TRAINED_FORMAT:
+        return None
+
+    def field(name: str) -> str:
+        if name not in header:
+            raise CheckpointError(f"{str(path)!r} is a {TRAINED_FORMAT} checkpoint without its {name!r} metadata field")
+        return header[name]
+
+    def bad(name: str, problem: str) -> CheckpointError:
+        return CheckpointError(f"{str(path)!r}: the {name!r} metadata field {problem}")
+
+    def json_object(name: str) -> dict[str, object]:
+        try:
+            value = json.loads(field(name))
+        except json.JSONDecodeError as error:
+            raise bad(name, f"is not valid JSON ({error})") from None
+        if not isinstance(value, dict):
+            raise bad(name, f"must be a JSON object, got {type(value).__name__}")
+        return value
+
+    version = field("format_version")
+    if version != TRAINED_FORMAT_VERSION:
+        raise bad(
+            "format_version",
+            f"is {version!r}, but this version of bidastereo reads {TRAINED_FORMAT} version "
+            f"{TRAINED_FORMAT_VERSION!r} only; upgrade bidastereo",
+        )
+    try:
+        config = BiDAStereoConfig.from_dict(json_object("config"))
+    except ValueError as error:
+        if isinstance(error, CheckpointError):
+            raise
+        raise bad("config", f"does not describe a BiDAStereoConfig: {error}") from None
+    flow = field("flow")
+    if not flow:
+        raise bad("flow", "is empty; it must name the flow backend the network was trained with")
+    recommended = json_object("recommended")
+    problems = recommended_problems(recommended)
+    if problems:
+        raise bad("recommended", "is invalid: " + "; ".join(problems))
+    return TrainedMetadata(config, flow, recommended, json_object("metadata"))
+
+
+def _is_integer(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def recommended_problems(recommended: Mapping[str, object]) -> list[str]:
+    """Every problem of a mapping of recommended inference settings (empty: valid).
+
+    Keys must be among :data:`RECOMMENDED_KEYS`; ``iters`` an even integer >= 2, ``window`` an
+    integer >= 1, ``overlap`` an integer >= 0 or None, ``carry_state`` a bool or None,
+    ``schedule`` ``"stream"`` or ``"official"``; together they must make a valid schedule.
+    """
+    from .schedule import make_schedule
+
+    if not isinstance(recommended, Mapping):
+        return [f"recommended settings must be a mapping, got {type(recommended).__name__}"]
+    allowed = ", ".join(RECOMMENDED_KEYS)
+    problems = [f"unknown key {key!r} (allowed: {allowed})" for key in recommended if key not in RECOMMENDED_KEYS]
+    iters = recommended.get("iters", 2)
+    if not (_is_integer(iters) and iters >= 2 and iters % 2 == 0):
+        problems.append(f"iters must be an even integer >= 2, got {iters!r}")
+    window = recommended.get("window", 20)
+    if not (_is_integer(window) and window >= 1):
+        problems.append(f"window must be an integer >= 1, got {window!r}")
+    overlap = recommended.get("overlap")
+    if not (overlap is None or (_is_integer(overlap) and overlap >= 0)):
+        problems.append(f"overlap must be an integer >= 0 or None, got {overlap!r}")
+    carry_state = recommended.get("carry_state")
+    if carry_state is not None and not isinstance(carry_state, bool):
+        problems.append(f"carry_state must be true, false or None, got {carry_state!r}")
+    schedule = recommended.get("schedule", "stream")
+    if schedule not in ("stream", "official"):
+        problems.append(f"schedule must be 'stream' or 'official', got {schedule!r}")
+    if not problems:  # the values together: a schedule they make, and carry_state for it
+        try:
+            make_schedule(schedule, window, overlap)
+        except InputError as error:
+            problems.append(str(error))
+        if carry_state and schedule != "stream":
+            problems.append("carry_state=True needs schedule 'stream'")
+    return problems
 
 
 def _looks_like_safetensors(path: Path) -> bool:
@@ -139,9 +305,10 @@ def load_into(modules: Mapping[str, nn.Module], state: Mapping[str, Tensor], sou
     ]
     if problems:
         raise CheckpointError(f"{source} does not match the BiDAStereo network:\n  - " + "\n  - ".join(problems))
-    cast = {key: value.to(expected[key].dtype) for key, value in state.items()}
+    cast = {key: value.to(expected[key].dtype) for key, value in state.items()}  # e.g. fp16 files
     for part, part_state in split_checkpoint(cast).items():
-        modules[part].load_state_dict(part_state, strict=True)
+        if part in modules:  # a part not given (no RAFT) has no keys here: they were unexpected
+            modules[part].load_state_dict(part_state, strict=True)
     # Keys naming one module (aliases such as norm3 / downsample.1) must have agreed.
     loaded = join_checkpoint({part: module.state_dict() for part, module in modules.items()})
     disagreeing = sorted(key for key, value in cast.items() if not torch.equal(loaded[key], value))
@@ -159,6 +326,82 @@ def save_checkpoint(state: Mapping[str, Tensor], path: str | os.PathLike[str], *
     tensors = {key: value.detach().to("cpu").contiguous().clone() for key, value in state.items()}
     data = save(tensors, metadata={"format": "pt", "source": "bidastereo"})
     return write_bytes_atomically(path, data, overwrite=overwrite)
+
+
+def save_trained_weights(
+    path: str | os.PathLike[str],
+    network: BiDAStereoNet,
+    *,
+    flow: str,
+    recommended: Mapping[str, object],
+    metadata: Mapping[str, object] | None = None,
+    dtype: torch.dtype = torch.float16,
+    overwrite: bool = False,
+) -> Path:
+    """Save a stereo network trained by this library as a ``bidastereo-trained`` ``.safetensors`` file.
+
+    Stores ``network``'s state dict in the authors' key layout (the stereo part only: no RAFT),
+    floating-point tensors cast to ``dtype`` (others as they are), and the header metadata
+    described in this module's docstring. ``flow`` names the flow backend the network was trained
+    with (it becomes the loaded model's default); ``recommended`` holds inference settings (keys
+    among :data:`RECOMMENDED_KEYS`) that ``predict``/``stream`` use when the caller gives none;
+    ``metadata`` is anything JSON-serialisable (recipe, steps, data, measured quality).
+    The file is written atomically; an existing one is refused unless ``overwrite``.
+    Load it with ``StereoVideoModel.from_pretrained(path)``.
+    """
+    from .network import BiDAStereoNet
+
+    path = Path(path)
+    if path.suffix.lower() not in SAFETENSORS_SUFFIXES:
+        raise CheckpointError(f"cannot save {str(path)!r}: trained checkpoints are written as .safetensors")
+    if not isinstance(network, BiDAStereoNet):
+        raise InputError(f"network must be a BiDAStereoNet (the stereo network), got {type(network).__name__}")
+    if not isinstance(flow, str) or not flow:
+        raise InputError(f"flow must name the flow backend the network was trained with, got {flow!r}")
+    if flow == "raft":
+        raise InputError(
+            "flow='raft' cannot be a trained checkpoint's default: the file holds the stereo network only, "
+            "without RAFT weights; train and save with a weight-free backend such as 'dis'"
+        )
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise InputError(f"dtype must be a floating-point torch.dtype, got {dtype!r}")
+    problems = recommended_problems(recommended)
+    if problems:
+        raise InputError("invalid recommended settings: " + "; ".join(problems))
+    if metadata is not None and not isinstance(metadata, Mapping):
+        raise InputError(f"metadata must be a mapping (a JSON object), got {type(metadata).__name__}")
+    header = {
+        "format": TRAINED_FORMAT,
+        "format_version": TRAINED_FORMAT_VERSION,
+        "config": json.dumps(network.config.to_dict(), sort_keys=True),
+        "flow": flow,
+        "recommended": _json(dict(recommended), "recommended"),
+        "metadata": _json(dict(metadata or {}), "metadata"),
+    }
+    check_output_path(path, overwrite=overwrite)  # before the copy of every tensor
+    tensors = {
+        key: (value.to(dtype) if value.is_floating_point() else value).detach().to("cpu").contiguous().clone()
+        for key, value in join_checkpoint({"stereo": network.state_dict()}).items()
+    }
+    overflowing = sorted(
+        key for key, value in tensors.items() if value.is_floating_point() and not bool(torch.isfinite(value).all())
+    )
+    if overflowing:
+        raise InputError(
+            f"cannot save the network as {dtype}: {len(overflowing)} tensors hold NaN or infinite values "
+            f"(or values beyond the range of {dtype}): {_listing(overflowing)}"
+        )
+    return write_bytes_atomically(path, save(tensors, metadata=header), overwrite=overwrite)
+
+
+def _json(value: object, name: str) -> str:
+    try:
+        return json.dumps(value, sort_keys=True, allow_nan=False)
+    except (TypeError, ValueError) as error:
+        raise InputError(
+            f"{name} must be JSON-serialisable (dicts with string keys, lists, strings, finite numbers, "
+            f"booleans, None): {error}"
+        ) from None
 
 
 def check_checkpoint(state: Mapping[str, Tensor], source: str, config=None) -> None:

@@ -1,0 +1,435 @@
+"""Procedural dynamic stereo video with exact ground truth: for training, tests and demos.
+
+A scene is a stack of textured planar layers seen by a rectified stereo pair: a background
+that fills the view and several foreground objects of random shape. Each layer moves in the
+image (translation, rotation, scale, plus the parallax of a panning camera) and its disparity is
+a plane in the layer's own coordinates (so objects are slanted) whose offset changes over time
+(motion in depth). Nearer layers (larger disparity) hide farther ones in each view separately,
+so occlusions are right in both views.
+
+Why the ground truth is exact: a layer's colour at a left pixel ``x`` is its texture at
+``A x`` (``A`` an affine map, per layer and frame), and its disparity there is the plane
+``d(x) = p0 + p1 x + p2 y``. The same scene point appears in the right view at
+``x_r = x - d(x)``, which inverts in closed form (``x = (x_r + p0 + p2 y) / (1 - p1)``), so the
+right view is the texture under another affine map and is rendered directly, not warped from
+the left one. Left and right colours of a point differ only by the per-view photometric change
+and noise that the options add.
+
+Convention: frames are RGB uint8 ``[T, H, W, 3]``; ``disparity[t]`` is the left view's, in
+pixels, positive (``right(x - d, y) ~ left(x, y)``); ``flow[t]`` is the right view's flow from
+frame ``t`` to ``t + 1`` (``R[t](x) ~ R[t+1](x + f)``, the backward flow of
+:mod:`bidastereo.flow.base`), in full-resolution pixels, ``(x, y)`` order.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class SceneOptions:
+    """What a generated clip looks like. Disparities and speeds are in pixels (per frame)."""
+
+    height: int = 256
+    width: int = 320
+    frames: int = 20
+    objects: tuple[int, int] = (2, 6)  # fewest and most foreground objects
+    disparity_range: tuple[float, float] = (1.0, 48.0)
+    max_slant: float = 0.12  # largest |d disparity / d x| (and / d y) of a plane
+    max_speed: float = 4.0  # largest object speed in the image, pixels per frame
+    max_depth_speed: float = 0.6  # largest disparity change per frame
+    camera_motion: bool = True  # a panning and rocking camera: parallax proportional to disparity
+    photometric: bool = True  # per-view gain, bias and gamma, per-frame flicker
+    noise: float = 2.0  # std of the per-frame Gaussian sensor noise, grey levels
+    textureless: float = 0.15  # probability that a layer is (almost) untextured
+
+    def __post_init__(self) -> None:
+        if self.height < 8 or self.width < 8:
+            raise InputError(f"synthetic frames must be at least 8x8 pixels, got {self.height}x{self.width}")
+        if self.frames < 1:
+            raise InputError(f"a synthetic clip needs at least 1 frame, got {self.frames}")
+        low, high = self.disparity_range
+        if not 0 < low < high:
+            raise InputError(f"disparity_range must be (low, high) with 0 < low < high, got {self.disparity_range}")
+        if not 0 <= self.max_slant < 0.5:
+            raise InputError(f"max_slant must be in [0, 0.5), got {self.max_slant}")
+        if not 0 <= self.objects[0] <= self.objects[1]:
+            raise InputError(f"objects must be (fewest, most) with 0 <= fewest <= most, got {self.objects}")
+
+
+@dataclass(frozen=True)
+class SyntheticClip:
+    """A rendered clip and its ground truth (see the module's convention)."""
+
+    left: np.ndarray  # [T, H, W, 3] uint8
+    right: np.ndarray  # [T, H, W, 3] uint8
+    disparity: np.ndarray  # [T, H, W] float32, left view, pixels, > 0 everywhere
+    visible: np.ndarray  # [T, H, W] bool: the left pixel's point is seen in the right view too
+    flow: np.ndarray  # [T - 1, H, W, 2] float32, right view, frame t -> t + 1
+    flow_valid: np.ndarray  # [T - 1, H, W] bool: the point is still seen, inside the frame, at t + 1
+
+
+@dataclass
+class _Layer:
+    texture: np.ndarray  # [h, w, 3] float32 in [0, 255]
+    mask: np.ndarray  # [h, w] uint8, 1 where the layer exists (all ones for the background)
+    centre: np.ndarray  # image position of the texture centre at frame 0
+    velocity: np.ndarray  # image pixels per frame
+    angle: float
+    spin: float  # radians per frame
+    scale: float
+    growth: float  # scale factor per frame
+    offset: float  # disparity at the texture centre, frame 0
+    depth_speed: float  # disparity change per frame
+    slant: np.ndarray  # disparity gradient in texture pixels (du, dv)
+
+    def texture_map(self, t: int) -> np.ndarray:
+        """3x3 affine map from left-image pixels to texture pixels at frame ``t``."""
+        angle = self.angle + self.spin * t
+        scale = self.scale * self.growth**t
+        cos, sin = math.cos(angle) / scale, math.sin(angle) / scale
+        centre = self.centre + self.velocity * t
+        tex_centre = np.array([self.texture.shape[1] / 2, self.texture.shape[0] / 2])
+        rotation = np.array([[cos, sin], [-sin, cos]])
+        matrix = np.eye(3)
+        matrix[:2, :2] = rotation
+        matrix[:2, 2] = tex_centre - rotation @ centre
+        return matrix
+
+    def disparity_plane(self, t: int, texture_map: np.ndarray) -> np.ndarray:
+        """``(p0, p1, p2)`` with ``d = p0 + p1 x + p2 y`` in left-image pixels at frame ``t``."""
+        tex_centre = np.array([self.texture.shape[1] / 2, self.texture.shape[0] / 2])
+        gradient = self.slant @ texture_map[:2, :2]  # d/dx, d/dy through u = A x + b
+        p0 = self.offset + self.depth_speed * t + self.slant @ (texture_map[:2, 2] - tex_centre)
+        return np.array([p0, gradient[0], gradient[1]])
+
+
+def generate_clip(seed: int, options: SceneOptions | None = None) -> SyntheticClip:
+    """Render the clip of ``seed``: the same seed and options always give the same clip."""
+    options = options or SceneOptions()
+    rng = np.random.default_rng(seed)
+    layers = _make_scene(rng, options)
+    height, width, frames = options.height, options.width, options.frames
+    left_images, right_images, disparities, visible = [], [], [], []
+    right_ids, right_maps = [], []
+    photometric = _Photometric(rng, options)
+    for t in range(frames):
+        left, left_disp, left_id, _ = _render(layers, t, height, width, right_view=False)
+        right, _, right_id, maps = _render(layers, t, height, width, right_view=True)
+        left_images.append(photometric.apply(left, t, view=0, rng=rng))
+        right_images.append(photometric.apply(right, t, view=1, rng=rng))
+        disparities.append(left_disp)
+        visible.append(_seen_in_right(left_disp, left_id, right_id))
+        right_ids.append(right_id)
+        right_maps.append(maps)
+    flows, flow_valid = _right_flows(right_ids, right_maps, height, width)
+    return SyntheticClip(
+        left=np.stack(left_images),
+        right=np.stack(right_images),
+        disparity=np.stack(disparities).astype(np.float32),
+        visible=np.stack(visible),
+        flow=flows,
+        flow_valid=flow_valid,
+    )
+
+
+# ----------------------------------------------------------------------------- scene
+def _make_scene(rng: np.random.Generator, options: SceneOptions) -> list[_Layer]:
+    height, width = options.height, options.width
+    low, high = options.disparity_range
+    span = high - low
+    count = int(rng.integers(options.objects[0], options.objects[1] + 1))
+    pan = rng.uniform(-1, 1, size=2) * options.max_speed * np.array([1.0, 0.3]) if options.camera_motion else np.zeros(2)
+    # Parallax: a camera translation moves each layer in proportion to its disparity.
+    parallax = rng.uniform(-1, 1) * options.max_speed / high if options.camera_motion else 0.0
+    approach = rng.uniform(-0.5, 1.0) * options.max_depth_speed * 0.5 if options.camera_motion else 0.0
+
+    def layer(offset: float, mask: np.ndarray, texture: np.ndarray, centre: np.ndarray, reach: float, background: bool) -> _Layer:
+        own = np.zeros(2) if background else rng.uniform(-1, 1, size=2) * options.max_speed
+        # Slant and motion in depth are bounded so that the plane stays at disparity >= low / 2
+        # over its whole texture (``reach``: farthest texture pixel from its centre) for the clip.
+        depth_speed = approach * offset / high + (0.0 if background else rng.uniform(-1, 1) * options.max_depth_speed)
+        last = offset + depth_speed * max(options.frames - 1, 0)
+        if not low <= last <= high:
+            depth_speed = (min(max(last, low), high) - offset) / max(options.frames - 1, 1)
+        lowest = min(offset, offset + depth_speed * max(options.frames - 1, 0))
+        bound = min(options.max_slant * (0.5 if background else 1.0), max(lowest - low / 2, 0.0) / (2 * reach))
+        return _Layer(
+            texture=texture,
+            mask=mask,
+            centre=centre,
+            velocity=own + pan + np.array([parallax * offset, 0.0]),
+            angle=0.0 if background else float(rng.uniform(-math.pi, math.pi)),
+            spin=0.0 if background else float(rng.normal(0, 0.02)),
+            scale=1.0 if background else float(rng.uniform(0.7, 1.3)),
+            growth=1.0 if background else float(math.exp(rng.normal(0, 0.01))),
+            offset=offset,
+            depth_speed=depth_speed,
+            slant=rng.uniform(-1, 1, size=2) * bound,
+        )
+
+    # The background texture is large enough to cover the view over the whole clip.
+    travel = (np.abs(pan) + abs(parallax) * high) * options.frames + 8
+    bg_h = int(height + 2 * travel[1]) + 16
+    bg_w = int(width + 2 * travel[0] + high) + 16
+    background = _texture(rng, bg_h, bg_w, options)
+    bg_offset = low + rng.uniform(0, 0.3) * span
+    centre = np.array([width / 2, height / 2])
+    layers = [layer(bg_offset, np.ones((bg_h, bg_w), np.uint8), background, centre, math.hypot(bg_h, bg_w) / 2, True)]
+    for _ in range(count):
+        side = int(rng.uniform(0.15, 0.5) * min(height, width) * 2) + 8
+        offset = float(rng.uniform(bg_offset, high))
+        centre = rng.uniform([0, 0], [width, height])
+        texture = _texture(rng, side, side, options)
+        layers.append(layer(offset, _shape_mask(rng, side), texture, centre, side / math.sqrt(2), False))
+    return layers
+
+
+def _shape_mask(rng: np.random.Generator, side: int) -> np.ndarray:
+    """A random blob, polygon, ellipse or rectangle (or a union of two) filling part of a square."""
+    mask = np.zeros((side, side), np.uint8)
+    centre = side / 2
+    for _ in range(1 if rng.random() < 0.7 else 2):
+        kind = rng.integers(4)
+        cx, cy = centre + rng.normal(0, side * 0.08, size=2)
+        radius = side * rng.uniform(0.25, 0.45)
+        if kind == 0:
+            axes = (int(radius), int(radius * rng.uniform(0.3, 1.0)))
+            cv2.ellipse(mask, (int(cx), int(cy)), axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        elif kind == 1:
+            w, h = radius * rng.uniform(0.4, 1.0, size=2)
+            cv2.rectangle(mask, (int(cx - w), int(cy - h)), (int(cx + w), int(cy + h)), 1, -1)
+        else:
+            vertices = int(rng.integers(3, 12))
+            angles = np.sort(rng.uniform(0, 2 * math.pi, vertices))
+            radii = radius * (rng.uniform(0.4, 1.0, vertices) if kind == 2 else rng.uniform(0.8, 1.0, vertices))
+            points = np.stack([cx + radii * np.cos(angles), cy + radii * np.sin(angles)], axis=1)
+            cv2.fillPoly(mask, [points.astype(np.int32)], 1)
+    return mask
+
+
+# ----------------------------------------------------------------------------- textures
+def _texture(rng: np.random.Generator, height: int, width: int, options: SceneOptions) -> np.ndarray:
+    """An RGB texture ``[height, width, 3]`` float32 in [0, 255] of a randomly chosen kind."""
+    if rng.random() < options.textureless:
+        texture = _flat(rng, height, width)
+    else:
+        kind = rng.choice(4, p=[0.4, 0.25, 0.2, 0.15])
+        maker = (_noise_texture, _shapes_texture, _stripes_texture, _checker_texture)[kind]
+        texture = maker(rng, height, width)
+    # Slight blur: real optics, and bilinear resampling of the texture stays accurate.
+    return cv2.GaussianBlur(texture, (0, 0), 0.6).astype(np.float32)
+
+
+def _value_noise(rng: np.random.Generator, height: int, width: int, octaves: int, base: float) -> np.ndarray:
+    """Fractal noise in [0, 1]: random grids of growing resolution, cubic-upsampled and summed."""
+    total = np.zeros((height, width), np.float32)
+    weight_sum = 0.0
+    for octave in range(octaves):
+        cells = base * 2**octave
+        grid = rng.random((max(2, int(height / cells) + 2), max(2, int(width / cells) + 2))).astype(np.float32)
+        weight = 0.6**octave
+        total += weight * cv2.resize(grid, (width, height), interpolation=cv2.INTER_CUBIC)
+        weight_sum += weight
+    total /= weight_sum
+    total -= total.min()
+    return total / max(float(total.max()), 1e-6)
+
+
+def _palette(rng: np.random.Generator, values: np.ndarray, colours: int = 3) -> np.ndarray:
+    """Map values in [0, 1] through a random piecewise-linear colour ramp."""
+    stops = np.sort(rng.random(colours))
+    stops[0], stops[-1] = 0.0, 1.0
+    table = rng.uniform(0, 255, size=(colours, 3))
+    saturation = rng.uniform(0.0, 1.0)  # from grey to fully coloured: real scenes are mostly muted
+    table = saturation * table + (1 - saturation) * table.mean(axis=1, keepdims=True)
+    return np.stack([np.interp(values, stops, table[:, c]) for c in range(3)], axis=-1).astype(np.float32)
+
+
+def _noise_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    base = float(rng.choice([2.0, 4.0, 8.0, 16.0]))
+    values = _value_noise(rng, height, width, int(rng.integers(2, 5)), base)
+    return _palette(rng, values, int(rng.integers(2, 5)))
+
+
+def _shapes_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    image = np.empty((height, width, 3), np.float32)
+    image[:] = rng.uniform(0, 255, 3)
+    area = height * width
+    for _ in range(int(rng.integers(20, 60) * max(1.0, area / 40000))):
+        colour = tuple(float(c) for c in rng.uniform(0, 255, 3))
+        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
+        size = int(rng.uniform(2, max(3, min(height, width) / 6)))
+        kind = rng.integers(3)
+        if kind == 0:
+            cv2.circle(image, (x, y), size, colour, -1, cv2.LINE_AA)
+        elif kind == 1:
+            cv2.rectangle(image, (x, y), (x + size, y + int(size * rng.uniform(0.3, 2))), colour, -1, cv2.LINE_AA)
+        else:
+            end = (x + int(rng.normal(0, size * 2)), y + int(rng.normal(0, size * 2)))
+            cv2.line(image, (x, y), end, colour, int(rng.integers(1, 4)), cv2.LINE_AA)
+    return image
+
+
+def _stripes_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    angle = rng.uniform(0, math.pi)
+    period = rng.uniform(4, 24)
+    phase = (xs * math.cos(angle) + ys * math.sin(angle)) * 2 * math.pi / period
+    values = 0.5 + 0.5 * np.sin(phase)
+    values = 0.7 * values + 0.3 * _value_noise(rng, height, width, 2, 8.0)
+    return _palette(rng, values, 2)
+
+
+def _checker_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    ys, xs = np.mgrid[0:height, 0:width]
+    cell = int(rng.integers(4, 20))
+    values = ((xs // cell + ys // cell) % 2).astype(np.float32)
+    values = 0.8 * values + 0.2 * _value_noise(rng, height, width, 2, 4.0)
+    return _palette(rng, values, 2)
+
+
+def _flat(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """Nearly textureless: one colour, a faint gradient and faint noise (walls, sky, tables)."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    gradient = (xs / width - 0.5) * rng.normal(0, 20) + (ys / height - 0.5) * rng.normal(0, 20)
+    values = rng.uniform(20, 235, 3)[None, None] + gradient[..., None]
+    return (values + rng.normal(0, 1.0) * _value_noise(rng, height, width, 2, 4.0)[..., None]).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- rendering
+def _render(
+    layers: list[_Layer], t: int, height: int, width: int, *, right_view: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Colour ``[H, W, 3]``, disparity, front layer id and each layer's 3x3 image->texture map."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    colour = np.zeros((height, width, 3), np.float32)
+    depth = np.full((height, width), -np.inf)
+    front = np.full((height, width), -1, np.int32)
+    maps = []
+    for index, layer in enumerate(layers):
+        left_map = layer.texture_map(t)
+        p0, p1, p2 = layer.disparity_plane(t, left_map)
+        if right_view:
+            # Right pixel (x_r, y) shows the left pixel x = (x_r + p0 + p2 y) / (1 - p1).
+            to_left = np.array([[1 / (1 - p1), p2 / (1 - p1), p0 / (1 - p1)], [0, 1, 0], [0, 0, 1]])
+            image_map = left_map @ to_left
+            disparity = (xs + p0 + p2 * ys) / (1 - p1) - xs
+        else:
+            image_map = left_map
+            disparity = p0 + p1 * xs + p2 * ys
+        maps.append(image_map)
+        affine = image_map[:2].astype(np.float32)
+        flags = cv2.WARP_INVERSE_MAP
+        texture = cv2.warpAffine(
+            layer.texture, affine, (width, height), flags=flags | cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101
+        )
+        covered = cv2.warpAffine(
+            layer.mask, affine, (width, height), flags=flags | cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
+        ).astype(bool)
+        wins = covered & (disparity > depth)
+        colour[wins] = texture[wins]
+        depth[wins] = disparity[wins]
+        front[wins] = index
+    return colour, depth.astype(np.float32), front, maps
+
+
+def _seen_in_right(disparity: np.ndarray, left_id: np.ndarray, right_id: np.ndarray) -> np.ndarray:
+    """Left pixels whose point lands inside the right view on the same layer (both neighbours)."""
+    height, width = disparity.shape
+    xs = np.arange(width)[None, :] - disparity
+    inside = (xs >= 0) & (xs <= width - 1)
+    rows = np.arange(height)[:, None]
+    low = np.clip(np.floor(xs), 0, width - 1).astype(int)
+    high = np.clip(np.ceil(xs), 0, width - 1).astype(int)
+    return inside & (right_id[rows, low] == left_id) & (right_id[rows, high] == left_id)
+
+
+def _right_flows(
+    ids: list[np.ndarray], maps: list[list[np.ndarray]], height: int, width: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Right-view flow t -> t+1 of each pixel's front layer, and where that point is still seen."""
+    pairs = max(len(ids) - 1, 0)
+    flows = np.zeros((pairs, height, width, 2), np.float32)
+    valid = np.zeros((pairs, height, width), bool)
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    points = np.stack([xs, ys, np.ones_like(xs)], axis=-1)
+    for t in range(pairs):
+        for index in np.unique(ids[t]):
+            where = ids[t] == index
+            step = np.linalg.inv(maps[t + 1][index]) @ maps[t][index]  # image(t) -> texture -> image(t+1)
+            moved = points[where] @ step.T
+            flows[t][where] = (moved[:, :2] - points[where][:, :2]).astype(np.float32)
+        target = np.stack([xs, ys], axis=-1) + flows[t]
+        inside = (target[..., 0] >= 0) & (target[..., 0] <= width - 1) & (target[..., 1] >= 0) & (target[..., 1] <= height - 1)
+        tx = np.clip(np.round(target[..., 0]), 0, width - 1).astype(int)
+        ty = np.clip(np.round(target[..., 1]), 0, height - 1).astype(int)
+        valid[t] = inside & (ids[t + 1][ty, tx] == ids[t])
+    return flows, valid
+
+
+class _Photometric:
+    """Per-view colour gain, bias and gamma, a per-frame flicker, and sensor noise."""
+
+    def __init__(self, rng: np.random.Generator, options: SceneOptions) -> None:
+        self.options = options
+        if options.photometric:
+            self.gain = rng.uniform(0.85, 1.15, size=(2, 3))
+            self.bias = rng.uniform(-12, 12, size=(2, 3))
+            self.gamma = rng.uniform(0.85, 1.15, size=2)
+            self.flicker = rng.normal(0, 0.02, size=options.frames)
+        else:
+            self.gain, self.bias = np.ones((2, 3)), np.zeros((2, 3))
+            self.gamma, self.flicker = np.ones(2), np.zeros(options.frames)
+
+    def apply(self, image: np.ndarray, t: int, *, view: int, rng: np.random.Generator) -> np.ndarray:
+        out = image
+        if self.options.photometric:
+            out = 255.0 * (np.clip(image, 0, 255) / 255.0) ** self.gamma[view]
+            out = out * (self.gain[view] * (1 + self.flicker[t])) + self.bias[view]
+        if self.options.noise > 0:
+            out = out + rng.normal(0, self.options.noise, size=out.shape)
+        return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def save_clip(clip: SyntheticClip, folder: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+    """Write a clip as ``folder/left``, ``folder/right`` (PNG frames), ``folder/disparity`` (float32
+    ``.npy`` per frame, the left view's) and ``folder/occluded`` (PNG, 255 where the left pixel is
+    not seen in the right view), each file atomically; frames are named ``frame_000000``.
+
+    The layout is what ``bidastereo predict`` reads and ``bidastereo evaluate --gt`` scores against
+    (``--mask folder/occluded`` leaves occluded pixels out). Existing files are an error unless
+    ``overwrite``; the check covers every file before any is written.
+    """
+    from .errors import OutputExistsError
+    from .io import write_npy_disparity
+    from .io.atomic import AtomicFile
+    from .io.images import encode_png, rgb_to_bgr
+
+    folder = Path(folder)
+    names = [f"frame_{t:06d}" for t in range(clip.left.shape[0])]
+    targets = {part: [folder / part / f"{name}{suffix}" for name in names] for part, suffix in _SAVED_PARTS.items()}
+    existing = [path for paths in targets.values() for path in paths if path.exists()]
+    if existing and not overwrite:
+        raise OutputExistsError(f"'{existing[0]}' exists (and {len(existing) - 1} more); pass overwrite=True to replace them")
+    for part in targets:
+        (folder / part).mkdir(parents=True, exist_ok=True)
+    for t in range(len(names)):
+        for part, image in (("left", clip.left[t]), ("right", clip.right[t])):
+            with AtomicFile(targets[part][t], overwrite=overwrite) as output:
+                output.temporary_path.write_bytes(encode_png(rgb_to_bgr(image)))
+        write_npy_disparity(targets["disparity"][t], clip.disparity[t], overwrite=overwrite)
+        with AtomicFile(targets["occluded"][t], overwrite=overwrite) as output:
+            output.temporary_path.write_bytes(encode_png(np.where(clip.visible[t], 0, 255).astype(np.uint8)))
+    return folder
+
+
+_SAVED_PARTS = {"left": ".png", "right": ".png", "disparity": ".npy", "occluded": ".png"}

@@ -1,0 +1,631 @@
+"""Training and fine-tuning of the stereo network, with a frozen optical-flow backend.
+
+The recipe is the paper's (sec. 3.4): an L1 loss on every prediction of the cascade, weighted
+``0.9 ** (N - 1 - i)`` for prediction ``i`` of ``N``, AdamW with a one-cycle learning rate and
+gradient clipping. Flows come from a :class:`~bidastereo.flow.FlowBackend` held frozen (DIS by
+default: no weights), exactly as at inference, so a model is trained on the flows it will see.
+
+A run lives in one folder: ``checkpoint.pt`` (model, optimiser, schedule, step; written
+atomically every ``checkpoint_every`` steps), ``train.log`` (one JSON object per line) and
+``recipe.json``. Clip ``k`` of step ``s`` is a pure function of the recipe's seed, ``s`` and
+``k``, so a run stopped at any checkpoint and resumed gives the same weights as one that never
+stopped. Data: procedural clips of :mod:`bidastereo.synthetic` (held-out validation seeds never
+used in training) or the user's own folders with ground truth (:class:`FolderClips`).
+
+Optional *stream training* runs two consecutive windows of a clip, the second starting its
+shared frames from the first window's carried 1/16 motion state, so the network learns to use
+what ``carry_state=True`` gives it at inference.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .config import BiDAStereoConfig
+from .errors import CheckpointError, InputError
+from .flow import FlowBackend, create_flow_backend
+from .flow.base import check_flow_output
+from .network import BiDAStereoNet
+from .synthetic import SceneOptions, generate_clip
+
+logger = logging.getLogger(__name__)
+
+#: Synthetic seeds at or above this are never drawn for training: validation and test clips.
+HELD_OUT_SEEDS = 1_000_000
+#: The validation set of a run: ``validation_clips`` seeds from here.
+VALIDATION_SEED = HELD_OUT_SEEDS
+#: Test sets (benchmarks/quality.py, the quality regression test) draw from here.
+TEST_SEED = 2 * HELD_OUT_SEEDS
+
+CHECKPOINT_NAME = "checkpoint.pt"
+LOG_NAME = "train.log"
+RECIPE_NAME = "recipe.json"
+PRECISIONS = ("fp32", "bf16", "fp16")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Everything that decides a training run's result (saved with it, checked on resume)."""
+
+    config: str = "compact"  # "compact", "official", or a path to a JSON of BiDAStereoConfig.to_dict()
+    steps: int = 3000
+    batch_size: int = 1
+    frames: int = 5
+    height: int = 128
+    width: int = 160
+    iters: int = 6  # refinement iterations at 1/4 (half at 1/8 and 1/16), as at inference
+    learning_rate: float = 4e-4
+    weight_decay: float = 1e-5
+    warmup: float = 0.05  # fraction of the steps the one-cycle schedule spends rising
+    clip_grad: float = 1.0
+    loss_gamma: float = 0.9
+    max_disparity: float = 192.0  # ground truth above this (or non-finite) is not supervised
+    flow: str = "dis"
+    precision: str = "bf16"  # autocast type: "bf16" (CPU or CUDA), "fp16" (CUDA), "fp32"
+    stream_training: bool = False  # two windows per clip, the second carrying the first's state
+    overlap: int = 2  # frames the two windows share (stream training)
+    seed: int = 0
+    data: str = "synthetic"  # "synthetic" or a folder of sequences with ground truth (FolderClips)
+    data_format: str = "npy"  # disparity files of folder data: npy, png16, pfm or sintel
+    scene: dict = field(default_factory=dict)  # SceneOptions overrides for synthetic data
+    validation_clips: int = 8
+    validate_every: int = 250
+    checkpoint_every: int = 50
+    init: str | None = None  # a checkpoint to fine-tune from (any that from_pretrained reads)
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "frames", "height", "width", "validation_clips", "validate_every", "checkpoint_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise InputError(f"recipe {name} must be a positive integer, got {value!r}")
+        if self.iters < 2 or self.iters % 2:
+            raise InputError(f"recipe iters must be an even integer >= 2, got {self.iters}")
+        if self.height % 32 or self.width % 32:
+            raise InputError(f"training crops must be multiples of 32 pixels, got {self.height}x{self.width}")
+        if self.frames < 2:
+            raise InputError(f"training clips need at least 2 frames (the network aligns neighbours), got {self.frames}")
+        if self.precision not in PRECISIONS:
+            raise InputError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.stream_training and not 1 <= self.overlap < self.frames:
+            raise InputError(f"stream training needs 1 <= overlap < frames, got overlap {self.overlap}")
+        if self.data_format not in ("npy", "png16", "pfm", "sintel"):
+            raise InputError(f"data_format must be npy, png16, pfm or sintel, got {self.data_format!r}")
+        if not 0 < self.warmup < 1:
+            raise InputError(f"warmup must be a fraction in (0, 1), got {self.warmup}")
+        unknown = set(self.scene) - set(SceneOptions.__dataclass_fields__)
+        if unknown:
+            raise InputError(f"unknown scene options {sorted(unknown)}; known: {sorted(SceneOptions.__dataclass_fields__)}")
+
+    @property
+    def clip_frames(self) -> int:
+        """Frames a training clip holds: one window, or two sharing ``overlap`` frames."""
+        return 2 * self.frames - self.overlap if self.stream_training else self.frames
+
+    def model_config(self) -> BiDAStereoConfig:
+        if self.config == "compact":
+            return BiDAStereoConfig.compact()
+        if self.config == "official":
+            return BiDAStereoConfig()
+        path = Path(self.config)
+        try:
+            return BiDAStereoConfig.from_dict(json.loads(path.read_text()))
+        except (OSError, json.JSONDecodeError, ValueError) as error:
+            raise InputError(f"recipe config {self.config!r} is neither 'compact', 'official' nor a readable config JSON: {error}") from None
+
+
+#: Stage 1 of the shipped ``bidastereo-compact`` checkpoint: ``bidastereo train runs/compact``.
+COMPACT_RECIPE = Recipe(config="compact", steps=1500, frames=5, height=128, width=160, iters=6, learning_rate=3e-4)
+#: Stage 2: stream training from stage 1's weights,
+#: ``bidastereo train runs/compact-stream --recipe compact-stream``.
+COMPACT_STREAM_RECIPE = Recipe(
+    config="compact", steps=300, frames=5, height=128, width=160, iters=6, learning_rate=1e-4, warmup=0.1,
+    stream_training=True, overlap=2, seed=500_000, init="runs/compact",
+)
+#: The named recipes of ``bidastereo train --recipe``.
+RECIPES = {"compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "default": Recipe()}
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Clips of one step: frames ``[B, T, 3, H, W]`` float in [0, 255], ground truth ``[B, T, H, W]``."""
+
+    left: Tensor
+    right: Tensor
+    disparity: Tensor
+    valid: Tensor  # bool, where the ground truth is supervised
+
+
+# ----------------------------------------------------------------------------- data
+class SyntheticClips:
+    """Procedural clips: clip ``k`` of step ``s`` is seed ``recipe.seed + s * batch + k``."""
+
+    def __init__(self, recipe: Recipe) -> None:
+        self.recipe = recipe
+        self.options = SceneOptions(height=recipe.height, width=recipe.width, frames=recipe.clip_frames, **recipe.scene)
+        if recipe.seed + recipe.steps * recipe.batch_size >= HELD_OUT_SEEDS:
+            raise InputError(f"training seeds would reach the held-out seeds ({HELD_OUT_SEEDS} and above)")
+
+    def batch(self, step: int) -> Batch:
+        seeds = [self.recipe.seed + step * self.recipe.batch_size + k for k in range(self.recipe.batch_size)]
+        return clips_to_batch([generate_clip(seed, self.options) for seed in seeds], self.recipe.max_disparity)
+
+
+def validation_batches(recipe: Recipe) -> list[Batch]:
+    """The run's fixed held-out clips (seeds from :data:`VALIDATION_SEED`), one per batch."""
+    options = SceneOptions(height=recipe.height, width=recipe.width, frames=recipe.frames, **recipe.scene)
+    return [
+        clips_to_batch([generate_clip(VALIDATION_SEED + k, options)], recipe.max_disparity)
+        for k in range(recipe.validation_clips)
+    ]
+
+
+def clips_to_batch(clips: Sequence, max_disparity: float) -> Batch:
+    """Stack :class:`~bidastereo.synthetic.SyntheticClip` s (or anything with left/right/disparity)."""
+    left = torch.stack([torch.from_numpy(c.left).permute(0, 3, 1, 2).float() for c in clips])
+    right = torch.stack([torch.from_numpy(c.right).permute(0, 3, 1, 2).float() for c in clips])
+    disparity = torch.stack([torch.from_numpy(np.asarray(c.disparity, np.float32)) for c in clips])
+    valid = torch.isfinite(disparity) & (disparity > 0) & (disparity < max_disparity)
+    return Batch(left, right, torch.nan_to_num(disparity), valid)
+
+
+class FolderClips:
+    """Random crops of the user's sequences with ground truth, for fine-tuning.
+
+    ``root`` holds one folder per sequence, each with ``left/``, ``right/`` (frames) and
+    ``disparity/`` (one map per left frame, in ``disparity_format``: npy, png16, pfm or
+    sintel). Clip ``k`` of step ``s`` is a crop chosen by ``(seed, s, k)``. Every sequence is
+    read and checked when this is built, so bad data fails before any step.
+    """
+
+    def __init__(self, recipe: Recipe, root: str | os.PathLike[str], disparity_format: str = "npy") -> None:
+        from .io import open_stereo, read_disparity
+
+        self.recipe = recipe
+        root = Path(root)
+        folders = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+        if (root / "left").is_dir():
+            folders = [root]
+        if not folders:
+            raise InputError(f"training data {str(root)!r}: no sequence folders with left/, right/ and disparity/")
+        self.sequences = []
+        for folder in folders:
+            for part in ("left", "right", "disparity"):
+                if not (folder / part).is_dir():
+                    raise InputError(f"training sequence {str(folder)!r} has no {part}/ folder")
+            frames = list(open_stereo(folder / "left", folder / "right"))
+            maps = sorted(p for p in (folder / "disparity").iterdir() if not p.name.startswith("."))
+            if len(maps) != len(frames):
+                raise InputError(f"training sequence {str(folder)!r}: {len(frames)} frames but {len(maps)} disparity maps")
+            disparity = np.stack([read_disparity(p, disparity_format) for p in maps])
+            height, width = frames[0][0].shape[:2]
+            if disparity.shape[1:] != (height, width):
+                raise InputError(
+                    f"training sequence {str(folder)!r}: disparity maps are {disparity.shape[2]}x{disparity.shape[1]}, "
+                    f"frames are {width}x{height}"
+                )
+            if len(frames) < recipe.clip_frames or height < recipe.height or width < recipe.width:
+                raise InputError(
+                    f"training sequence {str(folder)!r} ({len(frames)} frames of {width}x{height}) is smaller than a "
+                    f"training clip ({recipe.clip_frames} frames of {recipe.width}x{recipe.height})"
+                )
+            left = np.stack([pair[0] for pair in frames])
+            right = np.stack([pair[1] for pair in frames])
+            self.sequences.append((left, right, disparity))
+
+    def batch(self, step: int) -> Batch:
+        rng = np.random.default_rng([self.recipe.seed, step])
+        clips = []
+        for _ in range(self.recipe.batch_size):
+            left, right, disparity = self.sequences[int(rng.integers(len(self.sequences)))]
+            t = int(rng.integers(0, left.shape[0] - self.recipe.clip_frames + 1))
+            y = int(rng.integers(0, left.shape[1] - self.recipe.height + 1))
+            x = int(rng.integers(0, left.shape[2] - self.recipe.width + 1))
+            window = (slice(t, t + self.recipe.clip_frames), slice(y, y + self.recipe.height), slice(x, x + self.recipe.width))
+            clips.append(_Crop(left[window], right[window], disparity[window]))
+        return clips_to_batch(clips, self.recipe.max_disparity)
+
+
+@dataclass(frozen=True)
+class _Crop:
+    left: np.ndarray
+    right: np.ndarray
+    disparity: np.ndarray
+
+
+# ----------------------------------------------------------------------------- loss and forward
+def sequence_loss(predictions: Sequence[Tensor], disparity: Tensor, valid: Tensor, gamma: float = 0.9) -> Tensor:
+    """The paper's loss: ``sum_i gamma ** (N - 1 - i) * mean |d_i - d_gt|`` over supervised pixels.
+
+    ``predictions`` are the cascade's ``[bT, 1, H, W]`` signed x flows (disparity is their
+    negation), ``disparity``/``valid`` ``[bT, H, W]``.
+    """
+    count = len(predictions)
+    mask = valid.unsqueeze(1).float()
+    total = mask.sum().clamp_min(1.0)
+    loss = disparity.new_zeros(())
+    for i, prediction in enumerate(predictions):
+        error = (-prediction.float() - disparity.unsqueeze(1)).abs()
+        loss = loss + gamma ** (count - 1 - i) * (error * mask).sum() / total
+    return loss
+
+
+def _flows(backend: FlowBackend, right: Tensor) -> tuple[Tensor, Tensor]:
+    """Flows of every consecutive pair of each clip: ``[B * (T - 1), 2, H/4, W/4]`` twice."""
+    forwards, backwards = [], []
+    for clip in right:
+        pairs = list(range(clip.shape[0] - 1))
+        result = backend.compute(clip, pairs)
+        forward, backward = check_flow_output(backend, result, len(pairs), *clip.shape[-2:], clip.device)
+        forwards.append(forward)
+        backwards.append(backward)
+    return torch.cat(forwards), torch.cat(backwards)
+
+
+def window_predictions(
+    network: BiDAStereoNet,
+    backend: FlowBackend,
+    left: Tensor,
+    right: Tensor,
+    iters: int,
+    *,
+    initial_motion_state: Tensor | None = None,
+    all_predictions: bool = True,
+):
+    """Run the network on clips ``[B, T, 3, H, W]`` (flows from the frozen backend)."""
+    frames = left.shape[1]
+    with torch.no_grad():
+        forward, backward = _flows(backend, right)
+    features = network.encode(torch.cat([left.flatten(0, 1), right.flatten(0, 1)]))
+    left_features, right_features = features.chunk(2)
+    return network.refine(
+        left_features,
+        right_features,
+        forward,
+        backward,
+        frames,
+        iters,
+        initial_motion_state=initial_motion_state,
+        all_predictions=all_predictions,
+    )
+
+
+def batch_loss(network: BiDAStereoNet, backend: FlowBackend, batch: Batch, recipe: Recipe) -> tuple[Tensor, float]:
+    """Training loss of one batch and the EPE of its final predictions (for the log)."""
+    if not recipe.stream_training:
+        output = window_predictions(network, backend, batch.left, batch.right, recipe.iters)
+        loss = sequence_loss(output.predictions, batch.disparity.flatten(0, 1), batch.valid.flatten(0, 1), recipe.loss_gamma)
+        return loss, _epe(output.predictions[-1], batch.disparity, batch.valid)
+    first = slice(0, recipe.frames)
+    second = slice(recipe.frames - recipe.overlap, recipe.clip_frames)
+    output = window_predictions(network, backend, batch.left[:, first], batch.right[:, first], recipe.iters)
+    loss = sequence_loss(output.predictions, batch.disparity[:, first].flatten(0, 1), batch.valid[:, first].flatten(0, 1), recipe.loss_gamma)
+    # The second window's shared frames start from the first's 1/16 motion state, as with carry_state.
+    state = output.motion_state_1_16.unflatten(0, (batch.left.shape[0], recipe.frames))
+    carried = state[:, recipe.frames - recipe.overlap :].detach()
+    fresh = network.initial_motion_state(recipe.frames - recipe.overlap, *state.shape[-2:])
+    initial = torch.cat([carried, fresh.unsqueeze(0).expand(state.shape[0], -1, -1, -1, -1)], dim=1).flatten(0, 1)
+    output2 = window_predictions(network, backend, batch.left[:, second], batch.right[:, second], recipe.iters, initial_motion_state=initial)
+    loss2 = sequence_loss(output2.predictions, batch.disparity[:, second].flatten(0, 1), batch.valid[:, second].flatten(0, 1), recipe.loss_gamma)
+    return (loss + loss2) / 2, _epe(output2.predictions[-1], batch.disparity[:, second], batch.valid[:, second])
+
+
+def _epe(prediction: Tensor, disparity: Tensor, valid: Tensor) -> float:
+    error = (-prediction.detach().float()[:, 0] - disparity.flatten(0, 1)).abs()
+    mask = valid.flatten(0, 1)
+    return float(error[mask].mean()) if mask.any() else float("nan")
+
+
+def autocast(device: torch.device, precision: str):
+    """The autocast context of ``precision`` on ``device`` (a clear error where it cannot run)."""
+    if precision == "fp32":
+        return nullcontext()
+    if precision == "fp16" and device.type != "cuda":
+        raise InputError(f"precision 'fp16' needs a CUDA device (got {device.type}); use 'bf16' or 'fp32'")
+    if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise InputError("precision 'bf16' is not supported by this GPU; use 'fp16' or 'fp32'")
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    return torch.autocast(device.type, dtype=dtype)
+
+
+# ----------------------------------------------------------------------------- the run
+@dataclass
+class TrainingState:
+    step: int
+    network: BiDAStereoNet
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    best_validation_epe: float = math.inf
+    elapsed_seconds: float = 0.0  # training time of every session of the run so far
+
+
+class Trainer:
+    """One training run in ``folder``: builds or resumes it, then steps, validates and checkpoints."""
+
+    def __init__(self, recipe: Recipe, folder: str | os.PathLike[str], *, device: torch.device | str = "cpu", data=None) -> None:
+        self.recipe = recipe
+        self.folder = Path(folder)
+        self.device = torch.device(device)
+        autocast(self.device, recipe.precision)  # fail now, not at the first step
+        self.config = recipe.model_config()
+        if recipe.precision == "bf16" and self.device.type == "cpu" and recipe.frames < self.config.stereo.gru_kernel:
+            logger.warning(
+                "bf16 on CPU with %d-frame windows: oneDNN's backward of the %d-tap temporal convolutions gives "
+                "non-finite gradients on windows shorter than the kernel; such steps are skipped (use --frames %d or fp32)",
+                recipe.frames, self.config.stereo.gru_kernel, self.config.stereo.gru_kernel,
+            )
+        raft = self._frozen_raft() if recipe.flow == "raft" else None
+        self.backend = create_flow_backend(recipe.flow, raft=raft, device=self.device)
+        self.data = data if data is not None else self._data()
+        self.validation = validation_batches(recipe) if recipe.data == "synthetic" else []
+        # fp16 needs loss scaling (its range is narrow); bf16 and fp32 do not.
+        self.scaler = torch.amp.GradScaler("cuda", enabled=recipe.precision == "fp16")
+        self.state = self._resume_or_start()
+
+    def _frozen_raft(self):
+        """RAFT with the ``init`` checkpoint's weights (``raft.model.*``), frozen, for ``flow="raft"``."""
+        from .network import RAFT
+        from .weights import RAFT_PREFIX, load_into, read_checkpoint
+
+        if not self.recipe.init or Path(self.recipe.init).is_dir():
+            raise InputError("flow 'raft' needs init: a checkpoint file with RAFT weights (raft.model.*), e.g. the authors'")
+        state = read_checkpoint(self.recipe.init)
+        raft = RAFT(self.config.raft)
+        load_into({"raft": raft}, {k: v for k, v in state.items() if k.startswith(RAFT_PREFIX)}, f"RAFT of {self.recipe.init!r}")
+        raft.to(self.device).eval().requires_grad_(False)
+        return raft
+
+    def _data(self):
+        if self.recipe.data == "synthetic":
+            return SyntheticClips(self.recipe)
+        return FolderClips(self.recipe, self.recipe.data, self.recipe.data_format)
+
+    def _new_state(self) -> TrainingState:
+        torch.manual_seed(self.recipe.seed)
+        network = BiDAStereoNet(self.config)
+        if self.recipe.init:
+            _load_initial_weights(network, self.recipe.init)
+        network.to(self.device).train()
+        optimizer = torch.optim.AdamW(network.parameters(), lr=self.recipe.learning_rate, weight_decay=self.recipe.weight_decay, eps=1e-8)
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            optimizer,
+            self.recipe.learning_rate,
+            total_steps=self.recipe.steps + 1,
+            pct_start=self.recipe.warmup,
+            cycle_momentum=False,
+            anneal_strategy="linear",
+        )
+        return TrainingState(0, network, optimizer, scheduler)
+
+    def _resume_or_start(self) -> TrainingState:
+        state = self._new_state()
+        path = self.folder / CHECKPOINT_NAME
+        if not path.exists():
+            return state
+        try:
+            saved = torch.load(path, map_location=self.device, weights_only=False)
+        except Exception as error:  # a truncated file from a killed writer cannot exist (atomic), but a foreign one can
+            raise CheckpointError(f"cannot read training checkpoint {str(path)!r}: {error}") from None
+        saved_recipe = saved.get("recipe") if isinstance(saved, dict) else None
+        changed = _recipe_changes(saved_recipe, self.recipe)
+        if changed is None or changed:
+            raise CheckpointError(
+                f"{str(path)!r} belongs to a run with another recipe (differs in: {', '.join(changed or ['everything'])}); "
+                "use a new folder, or the same recipe to resume"
+            )
+        state.network.load_state_dict(saved["network"])
+        state.optimizer.load_state_dict(saved["optimizer"])
+        state.scheduler.load_state_dict(saved["scheduler"])
+        if saved.get("scaler"):
+            self.scaler.load_state_dict(saved["scaler"])
+        state.step = saved["step"]
+        state.best_validation_epe = saved["best_validation_epe"]
+        state.elapsed_seconds = saved.get("elapsed_seconds", 0.0)
+        torch.set_rng_state(saved["torch_rng"])
+        _truncate_log(self.folder / LOG_NAME, state.step)
+        logger.info("resumed %s at step %d", path, state.step)
+        return state
+
+    def save(self) -> Path:
+        """Write the checkpoint atomically (a temporary file, then a rename)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / CHECKPOINT_NAME
+        temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        state = self.state
+        torch.save(
+            {
+                "recipe": _comparable(self.recipe),
+                "step": state.step,
+                "network": state.network.state_dict(),
+                "optimizer": state.optimizer.state_dict(),
+                "scheduler": state.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict(),
+                "best_validation_epe": state.best_validation_epe,
+                "elapsed_seconds": state.elapsed_seconds,
+                "torch_rng": torch.get_rng_state(),
+            },
+            temporary,
+        )
+        os.replace(temporary, path)
+        return path
+
+    def step(self) -> dict[str, float]:
+        """One optimisation step on the batch of the current step number."""
+        state, recipe = self.state, self.recipe
+        batch = self.data.batch(state.step)
+        batch = Batch(*(t.to(self.device) for t in (batch.left, batch.right, batch.disparity, batch.valid)))
+        state.network.train()
+        with autocast(self.device, recipe.precision):
+            loss, epe = batch_loss(state.network, self.backend, batch, recipe)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"training loss became {float(loss.detach())} at step {state.step}; lower the learning rate")
+        state.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.unscale_(state.optimizer)
+        grad_norm = torch.nn.utils.clip_grad_norm_(state.network.parameters(), recipe.clip_grad)
+        # A non-finite gradient (fp16 overflow, or a backend fault such as oneDNN's bf16 temporal
+        # convolutions on windows shorter than their kernel) is skipped, not applied.
+        finite = bool(torch.isfinite(grad_norm))
+        if finite or self.scaler.is_enabled():
+            self.scaler.step(state.optimizer)  # the fp16 scaler skips non-finite steps itself
+        self.scaler.update()
+        state.scheduler.step()
+        state.step += 1
+        record = {"loss": float(loss.detach()), "epe": epe, "grad_norm": float(grad_norm), "lr": state.scheduler.get_last_lr()[0]}
+        if not finite:
+            record["skipped"] = True
+            logger.warning("step %d: non-finite gradient, update skipped", state.step)
+        return record
+
+    @torch.no_grad()
+    def validate(self) -> float:
+        """Mean EPE over the fixed held-out clips (final prediction, the recipe's iterations)."""
+        if not self.validation:
+            return float("nan")
+        network = self.state.network.eval()
+        errors = []
+        with autocast(self.device, self.recipe.precision):
+            for batch in self.validation:
+                output = window_predictions(
+                    network, self.backend, batch.left.to(self.device), batch.right.to(self.device), self.recipe.iters, all_predictions=False
+                )
+                errors.append(_epe(output.disparity_flow, batch.disparity.to(self.device), batch.valid.to(self.device)))
+        return float(np.mean(errors))
+
+    def run(self, *, progress: bool = True, until: Callable[[], bool] | None = None) -> TrainingState:
+        """Train to ``recipe.steps`` (or until ``until()`` is true), checkpointing as it goes."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        (self.folder / RECIPE_NAME).write_text(json.dumps(asdict(self.recipe), indent=2) + "\n")
+        state, recipe = self.state, self.recipe
+        bar = _progress_bar(progress, recipe.steps, state.step)
+        last_validation = float("nan")
+        try:
+            with (self.folder / LOG_NAME).open("a") as log:
+                while state.step < recipe.steps and not (until and until()):
+                    started = time.perf_counter()
+                    record = self.step()
+                    state.elapsed_seconds += time.perf_counter() - started
+                    record.update(step=state.step, seconds=round(state.elapsed_seconds, 1))
+                    if state.step % recipe.validate_every == 0 or state.step == recipe.steps:
+                        last_validation = record["validation_epe"] = self.validate()
+                        if last_validation < state.best_validation_epe:
+                            state.best_validation_epe = last_validation
+                            torch.save(state.network.state_dict(), self.folder / "best.pt.tmp")
+                            os.replace(self.folder / "best.pt.tmp", self.folder / "best.pt")
+                    log.write(json.dumps(record) + "\n")
+                    log.flush()
+                    if state.step % recipe.checkpoint_every == 0 or state.step == recipe.steps:
+                        self.save()
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{record['loss']:.3f}", epe=f"{record['epe']:.2f}", val=f"{last_validation:.2f}")
+        finally:
+            bar.close()
+        return state
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop log records of steps after ``step`` (done after the last checkpoint, so about to be redone)."""
+    if not path.exists():
+        return
+    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text("".join(line + "\n" for line in kept))
+    os.replace(temporary, path)
+
+
+def _progress_bar(enabled: bool, total: int, initial: int):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, unit="step", desc="training", disable=not enabled, dynamic_ncols=True)
+
+
+def _comparable(recipe: Recipe) -> dict:
+    """The recipe fields that decide the result (how often to log or checkpoint does not)."""
+    fields = asdict(recipe)
+    for name in ("checkpoint_every",):
+        fields.pop(name)
+    return fields
+
+
+def _earlier_stages(recipe: Recipe) -> dict:
+    """The recipe and training time of the run this one started from (``init`` a run folder)."""
+    if not recipe.init or not Path(recipe.init).is_dir():
+        return {}
+    saved = torch.load(Path(recipe.init) / CHECKPOINT_NAME, map_location="cpu", weights_only=False)
+    return {"init_run": {"recipe": saved["recipe"], "steps_done": saved["step"], "training_seconds": round(saved.get("elapsed_seconds", 0))}}
+
+
+def _recipe_changes(saved: object, recipe: Recipe) -> list[str] | None:
+    """Fields where ``recipe`` differs from a checkpoint's saved one (``None``: not a recipe at all).
+
+    A field added to :class:`Recipe` after the checkpoint was written counts as its default.
+    """
+    if not isinstance(saved, dict):
+        return None
+    defaults = _comparable(Recipe())
+    current = _comparable(recipe)
+    return sorted(k for k, v in current.items() if saved.get(k, defaults[k]) != v)
+
+
+def _load_initial_weights(network: BiDAStereoNet, init: str) -> None:
+    """Fine-tuning start: the stereo part of a checkpoint of the same configuration, or the
+    float32 weights of a finished run's folder (its ``checkpoint.pt``)."""
+    from .weights import load_into, read_checkpoint
+
+    path = Path(init)
+    if path.is_dir():
+        checkpoint = path / CHECKPOINT_NAME
+        if not checkpoint.is_file():
+            raise CheckpointError(f"initial run folder {init!r} has no {CHECKPOINT_NAME}")
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        if saved["step"] != saved["recipe"]["steps"]:
+            raise CheckpointError(f"initial run {init!r} is not finished (step {saved['step']} of {saved['recipe']['steps']})")
+        state = saved["network"]
+    else:
+        state = read_checkpoint(init)
+    stereo = {k: v for k, v in state.items() if not k.startswith("raft.")}
+    load_into({"stereo": network}, stereo, f"initial checkpoint {init!r}")
+
+
+def export_weights(
+    trainer: Trainer,
+    path: str | os.PathLike[str],
+    *,
+    recommended: dict | None = None,
+    metadata: dict | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Save the run's network as fp16 ``.safetensors`` that ``from_pretrained`` loads, with its recipe.
+
+    ``recommended`` inference settings default to the recipe's iterations with the stream
+    schedule and independent windows (window 10, overlap 2); ``metadata`` is merged into the
+    recipe, steps, training time and device recorded here.
+    """
+    from .weights import save_trained_weights
+
+    recipe, state = trainer.recipe, trainer.state
+    settings = {"iters": recipe.iters, "window": 10, "overlap": 2, "carry_state": False, "schedule": "stream"}
+    settings.update(recommended or {})
+    record = {
+        "recipe": asdict(recipe),
+        "steps_done": state.step,
+        "training_seconds": round(state.elapsed_seconds),
+        "device": str(trainer.device),
+        "torch": torch.__version__,
+        "data": "bidastereo.synthetic procedural clips" if recipe.data == "synthetic" else f"folder {recipe.data}",
+        "best_validation_epe": state.best_validation_epe,
+        **_earlier_stages(recipe),
+        **(metadata or {}),
+    }
+    return save_trained_weights(path, state.network, flow=recipe.flow, recommended=settings, metadata=record, overwrite=overwrite)

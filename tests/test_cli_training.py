@@ -1,0 +1,74 @@
+"""``bidastereo synth`` and ``bidastereo train``: the offline path a newcomer takes, end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from model_helpers import tiny_config
+
+from bidastereo import StereoVideoModel, cli
+from bidastereo.io import open_stereo, read_npy_disparity
+from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training import COMPACT_RECIPE, Recipe
+from bidastereo.weights import read_trained_metadata
+
+
+def test_synth_writes_the_clip_of_its_seed(tmp_path, capsys):
+    assert cli.main(["synth", str(tmp_path / "demo"), "--frames", "3", "--size", "64x96", "--seed", "4"]) == 0
+    expected = generate_clip(4, SceneOptions(height=64, width=96, frames=3))
+    pairs = list(open_stereo(tmp_path / "demo" / "left", tmp_path / "demo" / "right"))
+    assert np.array_equal(np.stack([p[0] for p in pairs]), expected.left)
+    assert np.array_equal(read_npy_disparity(tmp_path / "demo" / "disparity" / "frame_000002.npy"), expected.disparity[2])
+    assert "3 frames of 96x64" in capsys.readouterr().out
+
+
+def test_synth_refuses_to_overwrite(tmp_path, capsys):
+    assert cli.main(["synth", str(tmp_path), "--frames", "2", "--size", "32x32"]) == 0
+    assert cli.main(["synth", str(tmp_path), "--frames", "2", "--size", "32x32", "--seed", "1"]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert cli.main(["synth", str(tmp_path), "--frames", "2", "--size", "32x32", "--seed", "1", "--overwrite"]) == 0
+
+
+def test_train_then_predict_with_the_exported_weights(tmp_path, capsys):
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(tiny_config().to_dict()))
+    out = tmp_path / "tiny.safetensors"
+    arguments = [
+        "train", str(tmp_path / "run"), "--config", str(config), "--steps", "3", "--frames", "2", "--size", "64x64",
+        "--iters", "2", "--precision", "fp32", "--validate-every", "3", "--no-progress", "--export", str(out),
+    ]
+    assert cli.main(arguments) == 0
+    assert "step 3 of 3" in capsys.readouterr().out
+    metadata = read_trained_metadata(out)
+    assert metadata.flow == "dis" and metadata.recommended["iters"] == 2
+    assert metadata.metadata["steps_done"] == 3 and metadata.metadata["recipe"]["steps"] == 3
+    # Running it again finds the run complete: nothing more is trained; the export is refused, not replaced.
+    assert cli.main(arguments) == 2
+    assert "exists" in capsys.readouterr().err
+    assert cli.main(["synth", str(tmp_path / "clip"), "--frames", "2", "--size", "64x64"]) == 0
+    model = StereoVideoModel.from_pretrained(out, device="cpu")
+    result = model.predict(*(np.stack(x) for x in zip(*open_stereo(tmp_path / "clip" / "left", tmp_path / "clip" / "right"))))
+    assert result.settings["iters"] == 2 and result.disparity.shape == (2, 64, 64)
+
+
+def test_train_defaults_are_the_shipped_recipe():
+    arguments = cli.build_parser().parse_args(["train", "runs/compact"])
+    changes = {name: getattr(arguments, name) for name in cli.RECIPE_OPTIONS if getattr(arguments, name) is not None}
+    assert changes == {} and arguments.size is None and arguments.recipe == "compact"
+    assert COMPACT_RECIPE.config == "compact" and COMPACT_RECIPE != Recipe()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--size", "60x64"], "multiples of 32"),
+        (["--precision", "fp16"], "fp16"),
+        (["--data", "/nonexistent/folder"], "no sequence folders"),
+    ],
+)
+def test_train_bad_options_fail_before_any_step(tmp_path, capsys, extra, message):
+    assert cli.main(["train", str(tmp_path / "run"), "--steps", "2", "--no-progress", *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()

@@ -1,0 +1,54 @@
+"""The shipped ``bidastereo-compact`` checkpoint: it loads offline and keeps its quality.
+
+A regression test, not a benchmark: two fixed held-out synthetic clips (test seeds, never used in
+training), the model's recommended settings, and a bound on the EPE set from the value measured
+when the checkpoint was made (docs/quality.md has the full measurement, benchmarks/quality.py
+makes it). A change to the network, the flow backend, the schedule or the weights that makes the
+model worse fails here.
+"""
+
+from __future__ import annotations
+
+import urllib.request
+
+import pytest
+
+from bidastereo import BiDAStereoConfig, StereoVideoModel, list_pretrained
+from bidastereo.metrics import sequence_metrics
+from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training import TEST_SEED
+
+#: Mean EPE (px) over the two clips when the checkpoint was exported, and the bound tested.
+MEASURED_EPE = 4.66
+EPE_BOUND = 5.6
+
+
+@pytest.fixture(scope="module")
+def compact() -> StereoVideoModel:
+    return StereoVideoModel.from_pretrained("bidastereo-compact", device="cpu")
+
+
+def test_the_compact_model_is_packaged_and_loads_without_network(monkeypatch):
+    def no_network(*args, **kwargs):
+        raise AssertionError("bidastereo-compact must not touch the network")
+
+    monkeypatch.setattr(urllib.request, "urlopen", no_network)
+    monkeypatch.setenv("BIDASTEREO_CACHE", "/nonexistent/cache")
+    model = StereoVideoModel.from_pretrained("bidastereo-compact", device="cpu")
+    assert "bidastereo-compact" in list_pretrained()
+    assert model.config == BiDAStereoConfig.compact()
+    assert model.raft is None and model.flow.name == "dis"
+    assert model.recommended["iters"] > 0 and "window" in model.recommended
+    assert model.metadata["recipe"]["config"] == "compact"
+    assert model.metadata["steps_done"] == model.metadata["recipe"]["steps"]
+
+
+def test_the_compact_model_keeps_its_accuracy_on_held_out_clips(compact):
+    options = SceneOptions(height=128, width=160, frames=8)
+    errors = []
+    for seed in (TEST_SEED + 1000, TEST_SEED + 1001):
+        clip = generate_clip(seed, options)
+        disparity = compact.predict(clip.left, clip.right).disparity
+        errors.append(sequence_metrics(disparity, clip.disparity, strict=True)["epe_mean"])
+    mean = sum(errors) / len(errors)
+    assert mean < EPE_BOUND, f"EPE {mean:.3f} px on the regression clips, measured {MEASURED_EPE} at export"
