@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import closing
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import torch
@@ -44,11 +45,13 @@ from .flow import registered_flow_backends
 from .hub import PRETRAINED, list_pretrained, packaged_checkpoint
 from .io import AtomicFile, StereoFrameFolders, StereoReader, open_stereo
 from .io.atomic import check_output_path
+from .io.ground_truth import DisparityFormat
 from .io.images import FrameSize, resize_frame
 from .metrics import DEFAULT_MAX_FB_ERROR, DEFAULT_RELATIVE_FB_ERROR, aggregate_metrics
 from .model import StereoVideoModel, resolve_device, resolve_settings
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, ExistingPolicy, OutputOptions, PredictionWriter
 from .schedule import Schedule, make_schedule
+from .training import PRECISIONS, RECIPES
 from .weights import TrainedMetadata, convert_checkpoint, read_trained_metadata
 
 logger = logging.getLogger(__name__)
@@ -424,7 +427,6 @@ def synth(arguments: argparse.Namespace) -> int:
 
     height, width = arguments.size
     options = SceneOptions(height=height, width=width, frames=arguments.frames)
-    Path(arguments.out).mkdir(parents=True, exist_ok=True)
     save_clip(generate_clip(arguments.seed, options), arguments.out, overwrite=arguments.overwrite)
     print(f"wrote {arguments.frames} frames of {width}x{height} (seed {arguments.seed}) to {arguments.out}: left/ right/ disparity/ occluded/")
     return 0
@@ -441,19 +443,19 @@ def train(arguments: argparse.Namespace) -> int:
     """Train (or resume, or fine-tune) in a run folder; optionally export the weights at the end."""
     from dataclasses import asdict
 
-    from .training import RECIPES, Recipe, Trainer, export_weights
+    from .training import Recipe, Trainer, export_weights
 
     base = RECIPES[arguments.recipe]
     changes = {name: getattr(arguments, name) for name in RECIPE_OPTIONS if getattr(arguments, name) is not None}
     if arguments.size is not None:
         changes["height"], changes["width"] = arguments.size
     recipe = Recipe(**{**asdict(base), **changes})
+    card = _export_card(arguments.export_metadata)  # a bad card fails now, not after hours of training
     if arguments.export:
         if recipe.flow == "raft":
             raise InputError("--export writes checkpoints without RAFT, so a model trained with flow 'raft' cannot be "
                              "exported; its weights stay in RUN/checkpoint.pt (train with --flow dis to export)")
         check_output_path(Path(arguments.export), overwrite=arguments.overwrite)
-        _export_card(arguments.export_metadata)  # a bad card fails now, not after hours of training
     if arguments.threads:
         torch.set_num_threads(arguments.threads)
     trainer = Trainer(recipe, arguments.run, device=resolve_device(arguments.device or "cpu"))
@@ -464,7 +466,6 @@ def train(arguments: argparse.Namespace) -> int:
     print(f"step {state.step} of {recipe.steps}; best validation EPE {state.best_validation_epe:.3f} px; "
           f"{state.elapsed_seconds / 3600:.2f} h of training in {arguments.run}")
     if arguments.export:
-        card = _export_card(arguments.export_metadata)
         recommended = card.pop("recommended", None)
         path = export_weights(trainer, arguments.export, recommended=recommended, metadata=card, overwrite=arguments.overwrite)
         print(f"exported fp16 weights to {path}")
@@ -495,7 +496,7 @@ def add_synth_arguments(make: argparse.ArgumentParser) -> None:
 
 def add_train_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("run", metavar="RUN", help="run folder: checkpoint.pt, train.log, recipe.json; resumed if present")
-    run.add_argument("--recipe", choices=("compact", "compact-stream", "default"), default="compact",
+    run.add_argument("--recipe", choices=tuple(RECIPES), default="compact",
                      help="starting recipe: compact (stage 1 of the shipped model, default), compact-stream "
                      "(its stage 2) or default (Recipe())")
     run.add_argument("--config", help="compact, official, or a JSON file of BiDAStereoConfig.to_dict()")
@@ -505,13 +506,13 @@ def add_train_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--size", type=frame_size, metavar="HxW", help="training crop, multiples of 32")
     run.add_argument("--iters", type=even_iterations, help="refinement iterations (as at inference)")
     run.add_argument("--learning-rate", type=positive_number)
-    run.add_argument("--precision", choices=("bf16", "fp16", "fp32"), help="autocast type (bf16: CPU or CUDA)")
+    run.add_argument("--precision", choices=PRECISIONS, help="autocast type (bf16: CPU or CUDA)")
     run.add_argument("--stream-training", action="store_true", default=None,
                      help="two windows per clip, the second carrying the first's motion state")
     run.add_argument("--overlap", type=positive_integer, help="frames the two windows share (stream training)")
     run.add_argument("--seed", type=int)
     run.add_argument("--data", help="synthetic (default), or a folder of sequences with left/ right/ disparity/")
-    run.add_argument("--data-format", choices=("npy", "png16", "pfm", "sintel"), help="disparity files of --data")
+    run.add_argument("--data-format", choices=get_args(DisparityFormat), help="disparity files of --data")
     run.add_argument("--init", help="checkpoint to fine-tune from (same configuration)")
     run.add_argument("--flow", choices=registered_flow_backends(), help="frozen flow backend (default dis)")
     run.add_argument("--validate-every", type=positive_integer)

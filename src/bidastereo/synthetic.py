@@ -91,24 +91,26 @@ class _Layer:
     depth_speed: float  # disparity change per frame
     slant: np.ndarray  # disparity gradient in texture pixels (du, dv)
 
+    @property
+    def texture_centre(self) -> np.ndarray:
+        return np.array([self.texture.shape[1] / 2, self.texture.shape[0] / 2])
+
     def texture_map(self, t: int) -> np.ndarray:
         """3x3 affine map from left-image pixels to texture pixels at frame ``t``."""
         angle = self.angle + self.spin * t
         scale = self.scale * self.growth**t
         cos, sin = math.cos(angle) / scale, math.sin(angle) / scale
         centre = self.centre + self.velocity * t
-        tex_centre = np.array([self.texture.shape[1] / 2, self.texture.shape[0] / 2])
         rotation = np.array([[cos, sin], [-sin, cos]])
         matrix = np.eye(3)
         matrix[:2, :2] = rotation
-        matrix[:2, 2] = tex_centre - rotation @ centre
+        matrix[:2, 2] = self.texture_centre - rotation @ centre
         return matrix
 
     def disparity_plane(self, t: int, texture_map: np.ndarray) -> np.ndarray:
         """``(p0, p1, p2)`` with ``d = p0 + p1 x + p2 y`` in left-image pixels at frame ``t``."""
-        tex_centre = np.array([self.texture.shape[1] / 2, self.texture.shape[0] / 2])
         gradient = self.slant @ texture_map[:2, :2]  # d/dx, d/dy through u = A x + b
-        p0 = self.offset + self.depth_speed * t + self.slant @ (texture_map[:2, 2] - tex_centre)
+        p0 = self.offset + self.depth_speed * t + self.slant @ (texture_map[:2, 2] - self.texture_centre)
         return np.array([p0, gradient[0], gradient[1]])
 
 
@@ -121,16 +123,17 @@ def generate_clip(seed: int, options: SceneOptions | None = None) -> SyntheticCl
     left_images, right_images, disparities, visible = [], [], [], []
     right_ids, right_maps = [], []
     photometric = _Photometric(rng, options)
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
     for t in range(frames):
-        left, left_disp, left_id, _ = _render(layers, t, height, width, right_view=False)
-        right, _, right_id, maps = _render(layers, t, height, width, right_view=True)
+        left, left_disp, left_id, _ = _render(layers, t, xs, ys, right_view=False)
+        right, _, right_id, maps = _render(layers, t, xs, ys, right_view=True)
         left_images.append(photometric.apply(left, t, view=0, rng=rng))
         right_images.append(photometric.apply(right, t, view=1, rng=rng))
         disparities.append(left_disp)
         visible.append(_seen_in_right(left_disp, left_id, right_id))
         right_ids.append(right_id)
         right_maps.append(maps)
-    flows, flow_valid = _right_flows(right_ids, right_maps, height, width)
+    flows, flow_valid = _right_flows(right_ids, right_maps, xs, ys)
     return SyntheticClip(
         left=np.stack(left_images),
         right=np.stack(right_images),
@@ -307,10 +310,13 @@ def _flat(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- rendering
 def _render(
-    layers: list[_Layer], t: int, height: int, width: int, *, right_view: bool
+    layers: list[_Layer], t: int, xs: np.ndarray, ys: np.ndarray, *, right_view: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
-    """Colour ``[H, W, 3]``, disparity, front layer id and each layer's 3x3 image->texture map."""
-    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    """Colour ``[H, W, 3]``, disparity, front layer id and each layer's 3x3 image->texture map.
+
+    ``xs``/``ys``: the pixel coordinates ``[H, W]`` (float64) of the view.
+    """
+    height, width = xs.shape
     colour = np.zeros((height, width, 3), np.float32)
     depth = np.full((height, width), -np.inf)
     front = np.full((height, width), -1, np.int32)
@@ -354,13 +360,13 @@ def _seen_in_right(disparity: np.ndarray, left_id: np.ndarray, right_id: np.ndar
 
 
 def _right_flows(
-    ids: list[np.ndarray], maps: list[list[np.ndarray]], height: int, width: int
+    ids: list[np.ndarray], maps: list[list[np.ndarray]], xs: np.ndarray, ys: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Right-view flow t -> t+1 of each pixel's front layer, and where that point is still seen."""
+    height, width = xs.shape
     pairs = max(len(ids) - 1, 0)
     flows = np.zeros((pairs, height, width, 2), np.float32)
     valid = np.zeros((pairs, height, width), bool)
-    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
     points = np.stack([xs, ys, np.ones_like(xs)], axis=-1)
     for t in range(pairs):
         for index in np.unique(ids[t]):
@@ -410,9 +416,9 @@ def save_clip(clip: SyntheticClip, folder: str | os.PathLike[str], *, overwrite:
     ``overwrite``; the check covers every file before any is written.
     """
     from .errors import OutputExistsError
-    from .io import write_npy_disparity
-    from .io.atomic import AtomicFile
-    from .io.images import encode_png, rgb_to_bgr
+    from .io import write_npy_disparity, write_rgb_png
+    from .io.atomic import write_bytes_atomically
+    from .io.images import encode_png
 
     folder = Path(folder)
     names = [f"frame_{t:06d}" for t in range(clip.left.shape[0])]
@@ -423,12 +429,11 @@ def save_clip(clip: SyntheticClip, folder: str | os.PathLike[str], *, overwrite:
     for part in targets:
         (folder / part).mkdir(parents=True, exist_ok=True)
     for t in range(len(names)):
-        for part, image in (("left", clip.left[t]), ("right", clip.right[t])):
-            with AtomicFile(targets[part][t], overwrite=overwrite) as output:
-                output.temporary_path.write_bytes(encode_png(rgb_to_bgr(image)))
+        write_rgb_png(targets["left"][t], clip.left[t], overwrite=overwrite)
+        write_rgb_png(targets["right"][t], clip.right[t], overwrite=overwrite)
         write_npy_disparity(targets["disparity"][t], clip.disparity[t], overwrite=overwrite)
-        with AtomicFile(targets["occluded"][t], overwrite=overwrite) as output:
-            output.temporary_path.write_bytes(encode_png(np.where(clip.visible[t], 0, 255).astype(np.uint8)))
+        occluded = encode_png(np.where(clip.visible[t], 0, 255).astype(np.uint8))
+        write_bytes_atomically(targets["occluded"][t], occluded, overwrite=overwrite)
     return folder
 
 

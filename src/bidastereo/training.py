@@ -28,6 +28,7 @@ from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import torch
@@ -37,6 +38,8 @@ from .config import BiDAStereoConfig
 from .errors import CheckpointError, InputError
 from .flow import FlowBackend, create_flow_backend
 from .flow.base import check_flow_output
+from .io.atomic import AtomicFile, write_bytes_atomically
+from .io.ground_truth import DisparityFormat
 from .network import BiDAStereoNet
 from .synthetic import SceneOptions, generate_clip
 
@@ -52,6 +55,7 @@ TEST_SEED = 2 * HELD_OUT_SEEDS
 CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "train.log"
 RECIPE_NAME = "recipe.json"
+BEST_NAME = "best.pt"
 PRECISIONS = ("fp32", "bf16", "fp16")
 
 
@@ -100,8 +104,8 @@ class Recipe:
             raise InputError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.stream_training and not 1 <= self.overlap < self.frames:
             raise InputError(f"stream training needs 1 <= overlap < frames, got overlap {self.overlap}")
-        if self.data_format not in ("npy", "png16", "pfm", "sintel"):
-            raise InputError(f"data_format must be npy, png16, pfm or sintel, got {self.data_format!r}")
+        if self.data_format not in get_args(DisparityFormat):
+            raise InputError(f"data_format must be one of {get_args(DisparityFormat)}, got {self.data_format!r}")
         if not 0 < self.warmup < 1:
             raise InputError(f"warmup must be a fraction in (0, 1), got {self.warmup}")
         unknown = set(self.scene) - set(SceneOptions.__dataclass_fields__)
@@ -302,23 +306,28 @@ def window_predictions(
 
 
 def batch_loss(network: BiDAStereoNet, backend: FlowBackend, batch: Batch, recipe: Recipe) -> tuple[Tensor, float]:
-    """Training loss of one batch and the EPE of its final predictions (for the log)."""
+    """Training loss of one batch and the EPE of its (last window's) final predictions, for the log."""
     if not recipe.stream_training:
-        output = window_predictions(network, backend, batch.left, batch.right, recipe.iters)
-        loss = sequence_loss(output.predictions, batch.disparity.flatten(0, 1), batch.valid.flatten(0, 1), recipe.loss_gamma)
-        return loss, _epe(output.predictions[-1], batch.disparity, batch.valid)
-    first = slice(0, recipe.frames)
-    second = slice(recipe.frames - recipe.overlap, recipe.clip_frames)
-    output = window_predictions(network, backend, batch.left[:, first], batch.right[:, first], recipe.iters)
-    loss = sequence_loss(output.predictions, batch.disparity[:, first].flatten(0, 1), batch.valid[:, first].flatten(0, 1), recipe.loss_gamma)
+        loss, output, epe = _window_loss(network, backend, batch, slice(None), recipe)
+        return loss, epe
+    first, output, _ = _window_loss(network, backend, batch, slice(0, recipe.frames), recipe)
     # The second window's shared frames start from the first's 1/16 motion state, as with carry_state.
     state = output.motion_state_1_16.unflatten(0, (batch.left.shape[0], recipe.frames))
     carried = state[:, recipe.frames - recipe.overlap :].detach()
     fresh = network.initial_motion_state(recipe.frames - recipe.overlap, *state.shape[-2:])
     initial = torch.cat([carried, fresh.unsqueeze(0).expand(state.shape[0], -1, -1, -1, -1)], dim=1).flatten(0, 1)
-    output2 = window_predictions(network, backend, batch.left[:, second], batch.right[:, second], recipe.iters, initial_motion_state=initial)
-    loss2 = sequence_loss(output2.predictions, batch.disparity[:, second].flatten(0, 1), batch.valid[:, second].flatten(0, 1), recipe.loss_gamma)
-    return (loss + loss2) / 2, _epe(output2.predictions[-1], batch.disparity[:, second], batch.valid[:, second])
+    second_window = slice(recipe.frames - recipe.overlap, recipe.clip_frames)
+    second, _, epe = _window_loss(network, backend, batch, second_window, recipe, initial_motion_state=initial)
+    return (first + second) / 2, epe
+
+
+def _window_loss(network, backend, batch: Batch, frames: slice, recipe: Recipe, *, initial_motion_state=None):
+    """``(loss, network output, EPE)`` of the window ``frames`` of every clip of ``batch``."""
+    left, right = batch.left[:, frames], batch.right[:, frames]
+    disparity, valid = batch.disparity[:, frames], batch.valid[:, frames]
+    output = window_predictions(network, backend, left, right, recipe.iters, initial_motion_state=initial_motion_state)
+    loss = sequence_loss(output.predictions, disparity.flatten(0, 1), valid.flatten(0, 1), recipe.loss_gamma)
+    return loss, output, _epe(output.predictions[-1], disparity, valid)
 
 
 def _epe(prediction: Tensor, disparity: Tensor, valid: Tensor) -> float:
@@ -440,10 +449,9 @@ class Trainer:
     def save(self) -> Path:
         """Write the checkpoint atomically (a temporary file, then a rename)."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        path = self.folder / CHECKPOINT_NAME
-        temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         state = self.state
-        torch.save(
+        with AtomicFile(self.folder / CHECKPOINT_NAME, overwrite=True) as output:
+            torch.save(
             {
                 "recipe": _comparable(self.recipe),
                 "step": state.step,
@@ -455,10 +463,9 @@ class Trainer:
                 "elapsed_seconds": state.elapsed_seconds,
                 "torch_rng": torch.get_rng_state(),
             },
-            temporary,
-        )
-        os.replace(temporary, path)
-        return path
+            output.temporary_path,
+            )
+        return output.path
 
     def step(self) -> dict[str, float]:
         """One optimisation step on the batch of the current step number."""
@@ -506,7 +513,8 @@ class Trainer:
     def run(self, *, progress: bool = True, until: Callable[[], bool] | None = None) -> TrainingState:
         """Train to ``recipe.steps`` (or until ``until()`` is true), checkpointing as it goes."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        (self.folder / RECIPE_NAME).write_text(json.dumps(asdict(self.recipe), indent=2) + "\n")
+        recipe_text = json.dumps(asdict(self.recipe), indent=2) + "\n"
+        write_bytes_atomically(self.folder / RECIPE_NAME, recipe_text.encode(), overwrite=True)
         state, recipe = self.state, self.recipe
         bar = _progress_bar(progress, recipe.steps, state.step)
         last_validation = float("nan")
@@ -521,8 +529,8 @@ class Trainer:
                         last_validation = record["validation_epe"] = self.validate()
                         if last_validation < state.best_validation_epe:
                             state.best_validation_epe = last_validation
-                            torch.save(state.network.state_dict(), self.folder / "best.pt.tmp")
-                            os.replace(self.folder / "best.pt.tmp", self.folder / "best.pt")
+                            with AtomicFile(self.folder / BEST_NAME, overwrite=True) as best:
+                                torch.save(state.network.state_dict(), best.temporary_path)
                     log.write(json.dumps(record) + "\n")
                     log.flush()
                     if state.step % recipe.checkpoint_every == 0 or state.step == recipe.steps:
@@ -539,9 +547,7 @@ def _truncate_log(path: Path, step: int) -> None:
     if not path.exists():
         return
     kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text("".join(line + "\n" for line in kept))
-    os.replace(temporary, path)
+    write_bytes_atomically(path, "".join(line + "\n" for line in kept).encode(), overwrite=True)
 
 
 def _progress_bar(enabled: bool, total: int, initial: int):
@@ -553,8 +559,7 @@ def _progress_bar(enabled: bool, total: int, initial: int):
 def _comparable(recipe: Recipe) -> dict:
     """The recipe fields that decide the result (how often to log or checkpoint does not)."""
     fields = asdict(recipe)
-    for name in ("checkpoint_every",):
-        fields.pop(name)
+    fields.pop("checkpoint_every")
     return fields
 
 
@@ -562,8 +567,19 @@ def _earlier_stages(recipe: Recipe) -> dict:
     """The recipe and training time of the run this one started from (``init`` a run folder)."""
     if not recipe.init or not Path(recipe.init).is_dir():
         return {}
-    saved = torch.load(Path(recipe.init) / CHECKPOINT_NAME, map_location="cpu", weights_only=False)
+    saved = _finished_run(recipe.init)
     return {"init_run": {"recipe": saved["recipe"], "steps_done": saved["step"], "training_seconds": round(saved.get("elapsed_seconds", 0))}}
+
+
+def _finished_run(folder: str) -> dict:
+    """The checkpoint of a finished run folder (a stage to start another from)."""
+    checkpoint = Path(folder) / CHECKPOINT_NAME
+    if not checkpoint.is_file():
+        raise CheckpointError(f"initial run folder {folder!r} has no {CHECKPOINT_NAME}")
+    saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    if saved["step"] != saved["recipe"]["steps"]:
+        raise CheckpointError(f"initial run {folder!r} is not finished (step {saved['step']} of {saved['recipe']['steps']})")
+    return saved
 
 
 def _recipe_changes(saved: object, recipe: Recipe) -> list[str] | None:
@@ -581,20 +597,10 @@ def _recipe_changes(saved: object, recipe: Recipe) -> list[str] | None:
 def _load_initial_weights(network: BiDAStereoNet, init: str) -> None:
     """Fine-tuning start: the stereo part of a checkpoint of the same configuration, or the
     float32 weights of a finished run's folder (its ``checkpoint.pt``)."""
-    from .weights import load_into, read_checkpoint
+    from .weights import RAFT_PREFIX, load_into, read_checkpoint
 
-    path = Path(init)
-    if path.is_dir():
-        checkpoint = path / CHECKPOINT_NAME
-        if not checkpoint.is_file():
-            raise CheckpointError(f"initial run folder {init!r} has no {CHECKPOINT_NAME}")
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        if saved["step"] != saved["recipe"]["steps"]:
-            raise CheckpointError(f"initial run {init!r} is not finished (step {saved['step']} of {saved['recipe']['steps']})")
-        state = saved["network"]
-    else:
-        state = read_checkpoint(init)
-    stereo = {k: v for k, v in state.items() if not k.startswith("raft.")}
+    state = _finished_run(init)["network"] if Path(init).is_dir() else read_checkpoint(init)
+    stereo = {k: v for k, v in state.items() if not k.startswith(RAFT_PREFIX)}
     load_into({"stereo": network}, stereo, f"initial checkpoint {init!r}")
 
 
