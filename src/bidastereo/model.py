@@ -93,6 +93,31 @@ def resolve_settings(
     }
 
 
+def check_settings(
+    *, iters: object, window: object, overlap: object, carry_state: object, schedule: object
+) -> tuple[int, Schedule, bool]:
+    """Check inference settings together; return ``(iters, schedule, carry_state)``.
+
+    One :class:`InputError` for the first bad value: ``iters`` an even integer >= 2,
+    ``carry_state`` True, False or None (off), ``schedule``/``window``/``overlap`` as
+    :func:`~bidastereo.schedule.make_schedule` takes them, and ``carry_state=True`` only with
+    ``"stream"``. Calls and checkpoints' recommendations are checked by this one function.
+    """
+    given = iters
+    try:
+        iters = operator.index(iters) if not isinstance(iters, bool) else None
+    except TypeError:
+        iters = None
+    if iters is None or iters < 2 or iters % 2:
+        raise InputError(f"iters must be an even integer >= 2, got {given!r} (half of them run at 1/16 and 1/8)")
+    if carry_state is not None and not isinstance(carry_state, bool):
+        raise InputError(f"carry_state must be True, False or None, got {carry_state!r}")
+    plan = make_schedule(schedule, window, overlap)
+    if carry_state and plan.name != "stream":
+        raise InputError("carry_state=True needs schedule='stream': the official schedule's windows are independent")
+    return iters, plan, bool(carry_state)
+
+
 @dataclass(frozen=True)
 class DisparityResult:
     """What :meth:`StereoVideoModel.predict` returns."""
@@ -392,22 +417,8 @@ class StereoVideoModel:
         chosen = resolve_settings(
             self.recommended, iters=iters, window=window, overlap=overlap, carry_state=carry_state, schedule=schedule
         )
-        iters, window, overlap = chosen["iters"], chosen["window"], chosen["overlap"]
-        carry_state, schedule = chosen["carry_state"], chosen["schedule"]
-        given = iters
-        try:
-            iters = operator.index(iters) if not isinstance(iters, bool) else None
-        except TypeError:
-            iters = None
-        if iters is None or iters < 2 or iters % 2:
-            raise InputError(f"iters must be an even integer >= 2 (half of it runs at 1/16 and 1/8), got {given!r}")
-        if carry_state is not None and not isinstance(carry_state, bool):
-            raise InputError(f"carry_state must be True, False or None, got {carry_state!r}")
-        plan = make_schedule(schedule, window, overlap)
-        stream = plan.name == "stream"
-        if carry_state and not stream:
-            raise InputError("carry_state=True needs schedule='stream': the official schedule's windows are independent")
-        options = WindowOptions(iters, share_between_windows=stream, carry_state=bool(carry_state))
+        iters, plan, carry_state = check_settings(**chosen)
+        options = WindowOptions(iters, share_between_windows=plan.name == "stream", carry_state=carry_state)
         backend = self.flow if flow is None else self._flow_backend(flow)
         return plan, options, backend
 

@@ -181,45 +181,25 @@ def _trained_metadata(header: Mapping[str, str] | None, path: Path) -> TrainedMe
     return TrainedMetadata(config, flow, recommended, json_object("metadata"))
 
 
-def _is_integer(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
 def recommended_problems(recommended: Mapping[str, object]) -> list[str]:
-    """Every problem of a mapping of recommended inference settings (empty: valid).
+    """The problems of a mapping of recommended inference settings (empty: valid): every unknown
+    key, and the first bad value.
 
-    Keys must be among :data:`RECOMMENDED_KEYS`; ``iters`` an even integer >= 2, ``window`` an
-    integer >= 1, ``overlap`` an integer >= 0 or None, ``carry_state`` a bool or None,
-    ``schedule`` ``"stream"`` or ``"official"``; together they must make a valid schedule.
+    Keys must be among :data:`RECOMMENDED_KEYS`; the values, with the library's defaults for
+    those left out, must pass :func:`bidastereo.model.check_settings`, the check of a call's
+    own settings.
     """
-    from .schedule import make_schedule
+    from .model import DEFAULT_SETTINGS, check_settings
 
     if not isinstance(recommended, Mapping):
         return [f"recommended settings must be a mapping, got {type(recommended).__name__}"]
     allowed = ", ".join(RECOMMENDED_KEYS)
     problems = [f"unknown key {key!r} (allowed: {allowed})" for key in recommended if key not in RECOMMENDED_KEYS]
-    iters = recommended.get("iters", 2)
-    if not (_is_integer(iters) and iters >= 2 and iters % 2 == 0):
-        problems.append(f"iters must be an even integer >= 2, got {iters!r}")
-    window = recommended.get("window", 20)
-    if not (_is_integer(window) and window >= 1):
-        problems.append(f"window must be an integer >= 1, got {window!r}")
-    overlap = recommended.get("overlap")
-    if not (overlap is None or (_is_integer(overlap) and overlap >= 0)):
-        problems.append(f"overlap must be an integer >= 0 or None, got {overlap!r}")
-    carry_state = recommended.get("carry_state")
-    if carry_state is not None and not isinstance(carry_state, bool):
-        problems.append(f"carry_state must be true, false or None, got {carry_state!r}")
-    schedule = recommended.get("schedule", "stream")
-    if schedule not in ("stream", "official"):
-        problems.append(f"schedule must be 'stream' or 'official', got {schedule!r}")
-    if not problems:  # the values together: a schedule they make, and carry_state for it
-        try:
-            make_schedule(schedule, window, overlap)
-        except InputError as error:
-            problems.append(str(error))
-        if carry_state and schedule != "stream":
-            problems.append("carry_state=True needs schedule 'stream'")
+    settings = {**DEFAULT_SETTINGS, **{key: value for key, value in recommended.items() if key in RECOMMENDED_KEYS}}
+    try:
+        check_settings(**settings)
+    except InputError as error:
+        problems.append(str(error))
     return problems
 
 
