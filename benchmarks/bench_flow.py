@@ -1,7 +1,8 @@
 """Flow time per frame pair: the RAFT backend against OpenCV DIS, measured in the same run.
 
-Both backends compute the forward and backward flow of every consecutive pair of a synthetic
-panning video (RAFT with randomly initialised weights: its cost does not depend on them).
+Every backend computes the forward and backward flow of every consecutive pair of a synthetic
+panning video (RAFT with randomly initialised weights: its cost does not depend on them):
+RAFT in fp32 and bf16, each at full and at half resolution (``RAFTFlow(scale=0.5)``), and DIS.
 Repetitions alternate between backends and the fastest counts. Run by hand::
 
     python benchmarks/bench_flow.py --frames 9 --height 360 --width 640
@@ -17,6 +18,7 @@ import torch
 from bidastereo.flow import DISFlow, RAFTFlow
 from bidastereo.network import RAFT
 from bidastereo.ops import Padding
+from bidastereo.precision import autocast
 
 
 def video(count: int, height: int, width: int) -> torch.Tensor:
@@ -39,19 +41,27 @@ def main() -> None:
     torch.manual_seed(0)
     frames = video(args.frames, args.height, args.width)
     pairs = list(range(args.frames - 1))
-    backends = {"raft": RAFTFlow(RAFT().eval()), "dis": DISFlow()}
+    raft = RAFT().eval()
+    backends = {  # name -> (backend, precision)
+        "raft": (RAFTFlow(raft), "fp32"),
+        "raft bf16": (RAFTFlow(raft), "bf16"),
+        "raft 0.5": (RAFTFlow(raft, scale=0.5), "fp32"),
+        "raft 0.5 bf16": (RAFTFlow(raft, scale=0.5), "bf16"),
+        "dis": (DISFlow(), "fp32"),
+    }
     best = {name: float("inf") for name in backends}
     for _ in range(args.repeat):
-        for name, backend in backends.items():
+        for name, (backend, precision) in backends.items():
             backend.reset()
             start = time.perf_counter()
-            backend.compute(frames, pairs)
+            with autocast(precision, torch.device("cpu")):
+                backend.compute(frames, pairs)
             best[name] = min(best[name], time.perf_counter() - start)
     print(f"{len(pairs)} pairs of {args.height}x{args.width} (padded {tuple(frames.shape[-2:])}), "
           f"{torch.get_num_threads()} threads, best of {args.repeat}")
-    print(f"{'backend':<8}{'ms per pair':>12}{'ratio to raft':>15}")
+    print(f"{'backend':<15}{'ms per pair':>12}{'ratio to raft':>15}")
     for name, seconds in best.items():
-        print(f"{name:<8}{1000 * seconds / len(pairs):>12.1f}{seconds / best['raft']:>15.3f}")
+        print(f"{name:<15}{1000 * seconds / len(pairs):>12.1f}{seconds / best['raft']:>15.3f}")
 
 
 if __name__ == "__main__":

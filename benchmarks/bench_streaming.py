@@ -17,14 +17,7 @@ import subprocess
 import sys
 import time
 
-
-def frames(count: int, height: int, width: int, seed: int):
-    import torch
-
-    generator = torch.Generator().manual_seed(seed)
-    base = torch.randint(0, 256, (3, height, width + count), generator=generator, dtype=torch.uint8)
-    for t in range(count):  # a texture panning one pixel per frame
-        yield base[:, :, t : t + width].clone()
+from synthetic_video import panning_frames
 
 
 def measure(args: argparse.Namespace) -> dict[str, float]:
@@ -42,8 +35,8 @@ def measure(args: argparse.Namespace) -> dict[str, float]:
     if args.schedule == "stream":
         options.update(overlap=args.overlap, carry_state=True)
     start = time.perf_counter()
-    count = sum(1 for _ in model.stream(frames(args.frames, args.height, args.width, 1),
-                                        frames(args.frames, args.height, args.width, 2), **options))
+    count = sum(1 for _ in model.stream(panning_frames(args.frames, args.height, args.width, 1),
+                                        panning_frames(args.frames, args.height, args.width, 2), **options))
     elapsed = time.perf_counter() - start
     return {"frames": count, "seconds": elapsed, "fps": count / elapsed,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}

@@ -7,7 +7,7 @@ never drawn for training or validation):
    set apart from both the training validation clips and the test clips):
    ``schedule="official"``, ``"stream"`` with ``carry_state`` off and on, each at windows 5, 10
    and 20; the best (lowest EPE + TEPE) is used below and is what the checkpoint recommends;
-2. the model with those settings next to ``cv2.StereoSGBM`` run frame by frame on the test
+2. the model with those settings (in each of ``--precisions``) next to ``cv2.StereoSGBM`` run frame by frame on the test
    clips: EPE, bad-1px and TEPE over every pixel (SGBM's invalid pixels count as disparity 0,
    i.e. as errors of their full disparity), and SGBM's figures on its own valid pixels only;
 3. on real frames without ground truth (``--real``, e.g. ``../shared/real-demo``): the
@@ -129,13 +129,16 @@ def synthetic_part(model: StereoVideoModel, settings: dict, args: argparse.Names
     largest = max(float(c.disparity.max()) for c in clips)
     num_disparities = int(16 * np.ceil((largest + 1) / 16))  # SGBM gets the range the test set needs
 
-    sgbm_dense, sgbm_valid, model_rows = [], [], []
-    sgbm_coverage, model_seconds, sgbm_seconds = [], 0.0, 0.0
+    sgbm_dense, sgbm_valid = [], []
+    model_rows: dict[str, list[dict[str, float]]] = {precision: [] for precision in args.precisions}
+    model_seconds = dict.fromkeys(args.precisions, 0.0)
+    sgbm_coverage, sgbm_seconds = [], 0.0
     for clip in clips:
-        started = time.perf_counter()
-        result = model.predict(clip.left, clip.right, **settings)
-        model_seconds += time.perf_counter() - started
-        model_rows.append(scores(result.disparity.numpy(), clip.disparity))
+        for precision in args.precisions:
+            started = time.perf_counter()
+            result = model.predict(clip.left, clip.right, **settings, precision=precision)
+            model_seconds[precision] += time.perf_counter() - started
+            model_rows[precision].append(scores(result.disparity.numpy(), clip.disparity))
         started = time.perf_counter()
         classical = sgbm_video(clip.left, clip.right, num_disparities)
         sgbm_seconds += time.perf_counter() - started
@@ -144,13 +147,17 @@ def synthetic_part(model: StereoVideoModel, settings: dict, args: argparse.Names
         sgbm_dense.append(scores(np.nan_to_num(classical, nan=0.0), clip.disparity))
         sgbm_valid.append(scores(np.nan_to_num(classical, nan=0.0), clip.disparity, valid))
     frames = args.clips * args.frames
+    shown = {k: v for k, v in result.settings.items() if k != "precision"}
     rows = [
-        (f"model ({_settings_text(result.settings)})", {**mean_scores(model_rows), "coverage": 1.0, "fps": frames / model_seconds}),
+        (f"model ({_settings_text(shown | {'precision': precision})})",
+         {**mean_scores(model_rows[precision]), "coverage": 1.0, "fps": frames / model_seconds[precision]})
+        for precision in args.precisions
+    ] + [
         (f"SGBM dense (invalid = 0), {num_disparities} disparities", {**mean_scores(sgbm_dense), "coverage": float(np.mean(sgbm_coverage)), "fps": frames / sgbm_seconds}),
         ("SGBM on its valid pixels only", {**mean_scores(sgbm_valid), "coverage": float(np.mean(sgbm_coverage))}),
     ]
     report["synthetic"] = {"clips": args.clips, "frames": args.frames, "size": list(args.size), "seeds_from": TEST_SEED,
-                           "settings": dict(result.settings), "sgbm_num_disparities": num_disparities,
+                           "settings": shown, "precisions": args.precisions, "sgbm_num_disparities": num_disparities,
                            "rows": [{"method": n, **v} for n, v in rows]}
     print("\n" + table(rows, ["epe", "bad1", "tepe", "tbad1", "coverage", "fps"]) + "\n", flush=True)
 
@@ -212,6 +219,8 @@ def main() -> None:
     parser.add_argument("--picture", type=Path, help="write the real-frame comparison picture here")
     parser.add_argument("--json", type=Path, help="write every number here")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--precisions", type=lambda s: s.split(","), default=["fp32"],
+                        help="run the model on the test set in each of these, e.g. fp32,bf16 (default fp32)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -3,18 +3,50 @@
 Golden tests need ``../shared/reference`` (or ``$BIDASTEREO_REFERENCE_DIR``). Where it is
 missing they are skipped with the reason, except when ``BIDASTEREO_REQUIRE_REFERENCE=1``
 (set by ``.ci/run``): then they fail, so CI can never pass without checking the numerics.
+
+``BIDASTEREO_TYPECHECK=1`` (set by ``.ci/run``) checks every annotated function of the package
+at run time (jaxtyping shapes and dtypes, with beartype), by instrumenting ``bidastereo`` as it
+is imported: the hook goes in before any test module imports the package.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
-import torch
-from safetensors.torch import load_file
+
+TYPECHECK = os.environ.get("BIDASTEREO_TYPECHECK") == "1"
+if TYPECHECK:
+    if any(name == "bidastereo" or name.startswith("bidastereo.") for name in sys.modules):
+        raise pytest.UsageError("BIDASTEREO_TYPECHECK=1, but bidastereo was imported before tests/conftest.py")
+    from jaxtyping import install_import_hook
+
+    # PEP 484's numeric tower: an int is a valid float (fps=30), a float a valid complex.
+    install_import_hook("bidastereo", "beartype.beartype(conf=beartype.BeartypeConf(is_pep484_tower=True))")
+
+import torch  # noqa: E402
+from safetensors.torch import load_file  # noqa: E402
 
 DEFAULT_REFERENCE_DIR = Path(__file__).resolve().parents[2] / "shared" / "reference"
+
+
+@pytest.fixture(autouse=True)
+def _checker_off_outside_annotations(request: pytest.FixtureRequest):
+    """Turn the checker off in tests marked ``outside_annotations``: they pass values the
+    annotations exclude on purpose (to pin the error users get without the checker) or
+    stand-ins for annotated types."""
+    if not (TYPECHECK and request.node.get_closest_marker("outside_annotations")):
+        yield
+        return
+    import jaxtyping
+
+    jaxtyping.config.update("jaxtyping_disable", True)
+    try:
+        yield
+    finally:
+        jaxtyping.config.update("jaxtyping_disable", False)
 
 
 def reference_path() -> Path:

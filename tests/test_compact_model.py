@@ -52,3 +52,14 @@ def test_the_compact_model_keeps_its_accuracy_on_held_out_clips(compact):
         errors.append(sequence_metrics(disparity, clip.disparity, strict=True)["epe_mean"])
     mean = sum(errors) / len(errors)
     assert mean < EPE_BOUND, f"EPE {mean:.3f} px on the regression clips, measured {MEASURED_EPE} at export"
+
+
+def test_bf16_keeps_the_compact_models_accuracy_within_two_percent(compact):
+    """The issue's bound for reduced precision; on the 20-clip test set bf16 measured +0.1% EPE."""
+    clip = generate_clip(TEST_SEED + 1000, SceneOptions(height=128, width=160, frames=8))
+    errors = {
+        precision: sequence_metrics(compact.predict(clip.left, clip.right, precision=precision).disparity,
+                                    clip.disparity, strict=True)["epe_mean"]
+        for precision in ("fp32", "bf16")
+    }
+    assert abs(errors["bf16"] - errors["fp32"]) <= 0.02 * errors["fp32"], errors

@@ -193,6 +193,7 @@ def test_non_finite_values_are_rejected() -> None:
     assert sequence_metrics(pred, gt, valid) == sequence_metrics(pred, gt_without_nan, valid)
 
 
+@pytest.mark.outside_annotations
 def test_non_array_and_non_real_inputs_are_rejected() -> None:
     with pytest.raises(InputError, match="pred must be a torch.Tensor or numpy.ndarray, got list"):
         sequence_metrics([[[1.0]]], np.ones((1, 1, 1)))  # type: ignore[arg-type]

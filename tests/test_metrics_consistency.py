@@ -153,7 +153,7 @@ def test_bad_consistency_inputs_get_one_clear_error():
     message = "frames has shape (3, 16, 21, 3) but disparity has shape (3, 16, 20)"
     with pytest.raises(ShapeError, match=re.escape(message)):
         flow_consistency_from_frames(np.zeros((3, 16, 21, 3), np.uint8), disparity)
-    with pytest.raises(ShapeError, match="DIS needs a side of 12 px or more"):
+    with pytest.raises(ShapeError, match="DIS needs both sides of 16 px or more"):
         flow_consistency_from_frames(np.zeros((3, 8, 8)), np.zeros((3, 8, 8)))
     frames = np.zeros((3, 16, 20, 3))
     frames[2, 0, 0, 1] = np.nan
@@ -199,6 +199,7 @@ def test_mask_restricts_the_photometric_error():
     assert math.isnan(photometric_error(left, right, disparity, np.zeros_like(mask)).mean)
 
 
+@pytest.mark.outside_annotations
 def test_bad_photometric_inputs_get_one_clear_error():
     left, right = shifted_stereo(5)
     disparity = np.full((FRAMES, HEIGHT, WIDTH), 5.0)

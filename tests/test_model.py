@@ -45,7 +45,8 @@ def test_result_reports_its_settings(random_model):
     assert (result.disparity >= 0).all() and torch.isfinite(result.disparity).all()
     assert result.num_frames == 3 and result.frames_per_second > 0
     assert result.settings == {
-        "iters": 2, "window": 20, "overlap": 4, "carry_state": False, "schedule": "stream", "flow": "raft", "device": "cpu",
+        "iters": 2, "window": 20, "overlap": 4, "carry_state": False, "schedule": "stream", "flow": "raft",
+        "precision": "fp32", "device": "cpu",
     }
 
 
@@ -85,6 +86,7 @@ def _frames_then_fail():
     yield np.zeros((40, 48, 3), np.uint8)
 
 
+@pytest.mark.outside_annotations
 @pytest.mark.parametrize(
     "left, right, error, message",
     [
@@ -112,6 +114,7 @@ def test_bad_input_gets_one_clear_error(random_model, left, right, error, messag
         random_model.predict(left, right, iters=2)
 
 
+@pytest.mark.outside_annotations
 @pytest.mark.parametrize(
     "options, message",
     [
@@ -156,6 +159,7 @@ def test_an_iterable_of_pairs_is_accepted(random_model):
     assert [i for i, _ in random_model.stream(list(zip(left, right)), iters=2)] == [0, 1, 2]
 
 
+@pytest.mark.outside_annotations
 @pytest.mark.parametrize(
     "pairs, message",
     [

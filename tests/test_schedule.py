@@ -144,6 +144,7 @@ def test_every_frame_emitted_once_in_order(schedule: Schedule, total: int) -> No
         assert list(window.frames[: len(distinct)]) == distinct  # contiguous, a repeat at the end
 
 
+@pytest.mark.outside_annotations
 def test_plan_of_an_empty_video_and_bad_totals() -> None:
     assert plan(make_schedule("stream", 5), 0) == []
     assert plan(make_schedule("official", 4), 0) == []
@@ -293,6 +294,7 @@ def test_odd_kernels_duplicate_frames_in_the_authors_loop() -> None:
 # --- invalid settings ---------------------------------------------------------------------------
 
 
+@pytest.mark.outside_annotations
 @pytest.mark.parametrize(
     ("arguments", "message"),
     [

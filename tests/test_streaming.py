@@ -161,6 +161,7 @@ def run_stand_in(schedule, total):
     return outputs, network.calls
 
 
+@pytest.mark.outside_annotations
 @settings(max_examples=300, deadline=None)
 @given(
     total=st.integers(1, 60),
@@ -183,6 +184,7 @@ def test_every_frame_is_emitted_once_in_order_from_the_window_the_rules_say(tota
     assert calls == len(plan(schedule, total))
 
 
+@pytest.mark.outside_annotations
 def test_emission_lags_the_input_by_at_most_the_schedule_latency():
     schedule = make_schedule("stream", 6, 2)
     read = []

@@ -2,6 +2,7 @@
 
 * ``predict``: disparity of a stereo video (two frame folders, two videos or one side-by-side
   video), streamed frame by frame into files, with optional depth, previews and point clouds;
+* ``predict-many``: ``predict`` for every job of a manifest, on a Ray cluster;
 * ``convert-weights``: check a checkpoint and save it as ``.safetensors``;
 * ``evaluate``: the paper's metrics of predicted disparity files against ground truth.
 
@@ -19,8 +20,9 @@ import math
 import re
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import closing
+from dataclasses import dataclass
 from pathlib import Path
 from typing import get_args
 
@@ -45,13 +47,15 @@ from .flow import registered_flow_backends
 from .hub import PRETRAINED, list_pretrained, packaged_checkpoint
 from .io import AtomicFile, StereoFrameFolders, StereoReader, open_stereo
 from .io.atomic import check_output_path
+from .io.frames import StereoPair
 from .io.ground_truth import DisparityFormat
 from .io.images import FrameSize, resize_frame
 from .metrics import DEFAULT_MAX_FB_ERROR, DEFAULT_RELATIVE_FB_ERROR, aggregate_metrics
 from .model import StereoVideoModel, resolve_device, resolve_settings
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, ExistingPolicy, OutputOptions, PredictionWriter
+from .precision import PRECISIONS, check_precision
 from .schedule import Schedule, make_schedule
-from .training import PRECISIONS, RECIPES
+from .training import RECIPES
 from .weights import TrainedMetadata, convert_checkpoint, read_trained_metadata
 
 logger = logging.getLogger(__name__)
@@ -111,10 +115,55 @@ def even_iterations(text: str) -> int:
 # --------------------------------------------------------------------------------- predict
 def predict(arguments: argparse.Namespace) -> int:
     """``bidastereo predict``: write the disparity (and more) of every frame of a stereo video."""
+    prepared = prepare_prediction(arguments)
+    if arguments.resume and prepared.names is not None and prepared.writer.is_complete(prepared.names):
+        print(f"every output exists already in '{arguments.out}'; nothing to do")
+        return 0
+    reader = prepared.reader
+    logger.info("input: %d x %d (HxW), %s frames", *prepared.input_size, reader.frame_count or "unknown number of")
+
+    model = load_model(prepared)
+    start = time.perf_counter()
+    with tqdm(total=reader.frame_count, unit="frame", desc="disparity", disable=None) as bar:
+        count = write_predictions(prepared, model, progress=bar.update)
+    check_point_cloud_frames(prepared.options.ply_frames, count)
+    elapsed = max(time.perf_counter() - start, 1e-9)
+    print(
+        f"{count} frames in {elapsed:.1f} s ({count / elapsed:.2f} frames/s): wrote {prepared.writer.files_written} "
+        f"files, kept {prepared.writer.files_kept} existing, in '{arguments.out}'"
+    )
+    return 0
+
+
+@dataclass
+class PreparedPrediction:
+    """A checked ``predict`` run: everything :func:`prepare_prediction` decided before a model is built."""
+
+    arguments: argparse.Namespace
+    options: OutputOptions
+    device: torch.device | None
+    checkpoint: str
+    schedule: Schedule
+    network: dict[str, object]
+    reader: StereoReader
+    names: list[str] | None  # the left images' stems of frame folders; None for videos
+    input_size: FrameSize
+    writer: PredictionWriter
+
+
+def prepare_prediction(
+    arguments: argparse.Namespace, *, existing: ExistingPolicy | None = None, folder_ready: bool = False
+) -> PreparedPrediction:
+    """Check every option and input of ``predict`` and the output folder; builds and writes nothing.
+
+    ``existing`` replaces the policy of ``--overwrite``/``--resume``; ``folder_ready``: another
+    process prepared the output folder (``predict-many``, whose segments share it).
+    """
     options = output_options(arguments)
     device = checked_device(arguments.device)
     checkpoint = checked_checkpoint(arguments.checkpoint)
     plan, network = network_settings(arguments, checkpoint_metadata(checkpoint))
+    check_precision(network["precision"], resolve_device(arguments.device))
     reader = open_stereo(arguments.left, arguments.right)
     names = reader.frame_names if isinstance(reader, StereoFrameFolders) else None
     input_size = first_frame_size(reader)
@@ -124,38 +173,77 @@ def predict(arguments: argparse.Namespace) -> int:
         Path(arguments.out),
         options,
         run_settings(arguments, options, checkpoint, network),
-        existing=existing_policy(arguments),
+        existing=existing or existing_policy(arguments),
         scale_frames=plan.window_size,
+        folder_ready=folder_ready,
     )
     writer.check(names)
-    if arguments.resume and names is not None and writer.is_complete(names):
-        print(f"every output exists already in '{arguments.out}'; nothing to do")
-        return 0
-    logger.info("input: %d x %d (HxW), %s frames", *input_size, reader.frame_count or "unknown number of")
+    return PreparedPrediction(arguments, options, device, checkpoint, plan, network, reader, names, input_size, writer)
 
-    model = StereoVideoModel.from_pretrained(checkpoint, flow=network["flow"], device=device, progress=True)
+
+def load_model(prepared: PreparedPrediction) -> StereoVideoModel:
+    """The model of a prepared run (its checkpoint, flow backend and device)."""
+    return StereoVideoModel.from_pretrained(
+        prepared.checkpoint, flow=prepared.network["flow"], device=prepared.device, progress=True
+    )
+
+
+def write_predictions(
+    prepared: PreparedPrediction,
+    model: StereoVideoModel,
+    *,
+    start: int = 0,
+    pairs: Iterable[StereoPair] | None = None,
+    written: range | None = None,
+    progress: Callable[[], object] | None = None,
+) -> int:
+    """Run the network over the input and write the files of its frames; returns the frames written.
+
+    ``pairs`` (default: the reader's) are the input from frame ``start`` on; only frames in
+    ``written`` (default: all) are written, the others being a segment's lead-in and tail
+    (``bidastereo.distributed``). ``progress`` is called once per frame written.
+    """
+    arguments, options, network, writer = prepared.arguments, prepared.options, prepared.network, prepared.writer
     left_images: dict[int, np.ndarray] = {}
     frames = model.stream(  # every setting given, so the run uses exactly what predict.json records
-        network_inputs(reader, arguments.resize, options.ply_frames, left_images),
+        network_inputs(
+            prepared.reader if pairs is None else pairs, arguments.resize, options.ply_frames, left_images, start
+        ),
         iters=network["iters"],
         window=network["window"],
         overlap=network["overlap"],
         carry_state=network["carry_state"],
         schedule=network["schedule"],
+        precision=network["precision"],
     )
-    start, count = time.perf_counter(), 0
-    with writer, tqdm(total=reader.frame_count, unit="frame", desc="disparity", disable=None) as bar:
+    count = 0
+    with writer:
         for index, disparity in frames:
-            writer.write(index, reader.frame_name(index), to_input_size(disparity, input_size).numpy(), left_images.pop(index, None))
+            index += start
+            left_image = left_images.pop(index, None)
+            if written is not None and index not in written:
+                if index >= written.stop:
+                    break
+                continue
+            disparity = to_input_size(disparity, prepared.input_size).numpy()
+            writer.write(index, prepared.reader.frame_name(index), disparity, left_image)
             count += 1
-            bar.update()
-    check_point_cloud_frames(options.ply_frames, count)
-    elapsed = max(time.perf_counter() - start, 1e-9)
-    print(
-        f"{count} frames in {elapsed:.1f} s ({count / elapsed:.2f} frames/s): wrote {writer.files_written} "
-        f"files, kept {writer.files_kept} existing, in '{arguments.out}'"
-    )
-    return 0
+            if progress is not None:
+                progress()
+    return count
+
+
+def predict_many(arguments: argparse.Namespace) -> int:
+    """``bidastereo predict-many``: ``predict`` for every job of a manifest, on a Ray cluster;
+    exit status 1 when a job failed (``docs/distributed.md``)."""
+    from .distributed import read_manifest, run_jobs, summary_table
+
+    jobs = read_manifest(arguments.manifest)
+    start = time.perf_counter()
+    results = run_jobs(jobs, arguments, progress=True)
+    print(summary_table(results))
+    print(f"in {time.perf_counter() - start:.1f} s")
+    return 0 if all(result.ok for result in results) else 1
 
 
 def output_options(arguments: argparse.Namespace) -> OutputOptions:
@@ -232,6 +320,7 @@ def network_settings(
         "carry_state": chosen["carry_state"],
         "schedule": plan.name,
         "flow": arguments.flow or (trained.flow if trained is not None else "raft"),
+        "precision": arguments.precision,
     }
 
 
@@ -275,18 +364,29 @@ def run_settings(
         "carry_state": network["carry_state"],
         "schedule": network["schedule"],
         "flow": network["flow"],
+        "precision": network["precision"],
         "device": str(resolve_device(arguments.device)),  # float results differ between devices
         "focal": options.focal,
         "baseline": options.baseline,
         "viz_max": options.viz_max,
-    }
+    } | (
+        # predict-many's segments restart the carried motion state, which changes the values
+        {"segment_frames": arguments.segment_frames}
+        if network["carry_state"] and getattr(arguments, "segment_frames", None)
+        else {}
+    )
 
 
 def network_inputs(
-    reader: StereoReader, size: FrameSize | None, keep: frozenset[int], kept: dict[int, np.ndarray]
+    pairs: Iterable[StereoPair],
+    size: FrameSize | None,
+    keep: frozenset[int],
+    kept: dict[int, np.ndarray],
+    start: int = 0,
 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """The reader's pairs at the network's size; input-size left frames in ``keep`` go to ``kept``."""
-    for index, (left, right) in enumerate(reader):
+    """The pairs (frames ``start``, ``start + 1``, ...) at the network's size; input-size left
+    frames in ``keep`` go to ``kept``."""
+    for index, (left, right) in enumerate(pairs, start):
         if index in keep:
             kept[index] = left
         yield resize_frame(left, size), resize_frame(right, size)
@@ -527,6 +627,24 @@ def add_train_arguments(run: argparse.ArgumentParser) -> None:
     run.set_defaults(command=train)
 
 
+def non_negative_number(text: str) -> float:
+    """A finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def non_negative_integer(text: str) -> int:
+    """An integer >= 0."""
+    if not re.fullmatch(r"\d+", text.strip()):
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return int(text)
+
+
 def positive_integer(text: str) -> int:
     """An integer >= 1."""
     try:
@@ -549,6 +667,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"bidastereo {__version__}")
     commands = parser.add_subparsers(dest="command_name", required=True, metavar="COMMAND")
     add_predict_arguments(commands.add_parser("predict", parents=[common], help="disparity of a stereo video"))
+    add_predict_many_arguments(
+        commands.add_parser("predict-many", parents=[common], help="many videos, or long ones, on a Ray cluster")
+    )
     convert = commands.add_parser("convert-weights", parents=[common], help="save a checkpoint as .safetensors")
     convert.add_argument("source", metavar="IN", help="checkpoint (.pth, .pt, .safetensors)")
     convert.add_argument("destination", metavar="OUT", help="output .safetensors file")
@@ -564,8 +685,22 @@ def add_predict_arguments(run: argparse.ArgumentParser) -> None:
     """The options of ``predict``."""
     run.add_argument("left", help="left frame folder, left video, or a side-by-side video")
     run.add_argument("right", nargs="?", help="right frame folder or right video (none for side-by-side)")
-    run.add_argument("--checkpoint", required=True, help=f"weights file or name ({', '.join(list_pretrained())})")
     run.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    add_prediction_options(run)
+    run.set_defaults(command=predict)
+
+
+def add_predict_many_arguments(run: argparse.ArgumentParser) -> None:
+    """The options of ``predict-many``: a manifest, the options of ``predict``, the cluster's."""
+    run.add_argument("manifest", metavar="MANIFEST", help="CSV with the header left,right,out, or a JSON list")
+    add_prediction_options(run)
+    add_cluster_options(run)
+    run.set_defaults(command=predict_many)
+
+
+def add_prediction_options(run: argparse.ArgumentParser) -> None:
+    """The options that ``predict`` and ``predict-many`` share (all but the input and ``--out``)."""
+    run.add_argument("--checkpoint", required=True, help=f"weights file or name ({', '.join(list_pretrained())})")
     formats = name_list(tuple(DISPARITY_SUFFIXES))
     run.add_argument("--format", action="extend", type=formats, help="npy (default), png16, pfm; may be repeated")
     run.add_argument("--depth", action="store_true", help="also write depth = focal * baseline / disparity")
@@ -587,10 +722,31 @@ def add_predict_arguments(run: argparse.ArgumentParser) -> None:
         "--flow", choices=registered_flow_backends(), help="default: the checkpoint's (raft for the authors')"
     )
     run.add_argument("--device", help="cpu, cuda, cuda:1, mps (default: CUDA, else MPS, else CPU)")
+    run.add_argument(
+        "--precision", choices=PRECISIONS, default="fp32",
+        help="fp32 (exact, default), bf16 (CPU, CUDA: about 2x faster on CPUs with AVX-512 BF16), fp16 (CUDA, MPS)",
+    )
     existing = run.add_mutually_exclusive_group()
     existing.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     existing.add_argument("--resume", action="store_true", help="finish an interrupted run into --out")
-    run.set_defaults(command=predict)
+
+
+def add_cluster_options(run: argparse.ArgumentParser) -> None:
+    """Where and how ``predict-many`` runs (``bidastereo.distributed``)."""
+    cluster = run.add_argument_group("cluster (Ray)")
+    cluster.add_argument(
+        "--ray-address", metavar="ADDRESS", help="cluster for ray.init(address=...) (default: a local instance, loopback only)"
+    )
+    cluster.add_argument("--cpus-per-task", type=positive_number, default=1.0, help="CPUs a worker holds (default 1)")
+    cluster.add_argument("--gpus-per-task", type=non_negative_number, default=0.0, help="GPUs (or a fraction) a worker holds")
+    cluster.add_argument("--workers", type=positive_integer, help="workers, one model each (default: as many as fit)")
+    cluster.add_argument(
+        "--segment-frames", type=positive_integer, metavar="N", help="cut longer videos into segments of about N frames"
+    )
+    cluster.add_argument(
+        "--max-retries", type=non_negative_integer, default=3, help="restarts of a worker that died, and retries of its task"
+    )
+    cluster.add_argument("--num-cpus", type=positive_integer, help="CPUs of the local instance (default: all)")
 
 
 def add_evaluate_arguments(score: argparse.ArgumentParser) -> None:

@@ -21,7 +21,7 @@ _FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 _NUMPY_FLOATS = (np.dtype(np.float16), np.dtype(np.float32), np.dtype(np.float64))
 
 
-def _as_tensor(x: Frame, what: str) -> Tensor:
+def _as_tensor(x: object, what: str) -> Tensor:
     if isinstance(x, np.ndarray):
         if x.dtype != np.uint8 and not np.issubdtype(x.dtype, np.floating):
             raise InputError(f"{what} has dtype {x.dtype}; expected uint8 or floating point RGB in [0, 255]")
@@ -82,8 +82,8 @@ def video_frames(video: Video, side: str) -> Iterator[Image]:
         if tensor.shape[0] == 0:
             raise InputError(f"{side} video has no frames")
         tensor = _channels_first(tensor, f"{side} video", prefer_last=isinstance(video, np.ndarray))
-        _check_values(tensor, f"{side} video")
         _check_size(tensor.shape[-2:], f"{side} video")
+        _check_values(tensor, f"{side} video")
         for frame in tensor.unbind(0):  # converted one frame at a time
             yield _as_float32(frame)
         return
@@ -108,8 +108,8 @@ def checked_frame(frame: Frame, what: str) -> Image:
     if tensor.dim() != 3:
         raise ShapeError(f"{what} has shape {tuple(tensor.shape)}; expected [3, H, W] or [H, W, 3]")
     tensor = _channels_first(tensor, what, prefer_last=isinstance(frame, np.ndarray))
-    _check_values(tensor, what)
     _check_size(tensor.shape[-2:], what)
+    _check_values(tensor, what)
     return _as_float32(tensor)
 
 
@@ -145,7 +145,7 @@ def stereo_pairs(left: Video | FramePairs, right: Video | None) -> Iterator[tupl
         count += 1
 
 
-def _checked_pairs(pairs: FramePairs) -> Iterator[tuple[Image, Image]]:
+def _checked_pairs(pairs: Video | FramePairs) -> Iterator[tuple[Image, Image]]:
     if isinstance(pairs, (Tensor, np.ndarray, str, bytes)) or not isinstance(pairs, Iterable):
         raise InputError(
             f"with right=None, left must be an iterable of (left, right) frame pairs, got {type(pairs).__name__}"
@@ -184,7 +184,7 @@ def _check_lengths(left: Video, right: Video) -> None:
         raise InputError(f"left has {left_length} frames, right has {right_length}")
 
 
-def known_length(video: Video) -> int | None:
+def known_length(video: Video | FramePairs) -> int | None:
     """The number of frames when the container knows it (``len``, or a reader's ``frame_count``)."""
     try:
         return len(video)  # type: ignore[arg-type]

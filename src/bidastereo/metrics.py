@@ -185,8 +185,9 @@ DEFAULT_MAX_FB_ERROR = 1.0
 DEFAULT_RELATIVE_FB_ERROR = 0.05
 """Part of the forward-backward threshold proportional to the two flows' lengths."""
 
-DIS_MIN_SIDE = 12
-"""OpenCV's DIS needs frames whose height or width is at least this many pixels."""
+DIS_MIN_SIDE = 16
+"""Frames need both sides of at least this many pixels: OpenCV's DIS refuses or crashes on smaller ones
+(13x40 and 16x2 crash the process with OpenCV 5.1)."""
 
 _LUMA_WEIGHTS = (0.299, 0.587, 0.114)  # ITU-R BT.601, as OpenCV's COLOR_RGB2GRAY
 
@@ -512,12 +513,19 @@ def _bilinear(image: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
 
 
 def _dis_pairs(grey: Callable[[int], np.ndarray], count: int) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
-    """``(flow_to_next, flow_to_previous)``, float32 ``[2, H, W]``, of each consecutive pair of grey frames."""
-    estimator = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    """``(flow_to_next, flow_to_previous)``, float32 ``[2, H, W]``, of each consecutive pair of grey frames.
+
+    A new estimator for each flow: a reused one carries state from call to call, so a pair's flow
+    would depend on the pairs before it (and scores of chunks would not pool exactly).
+    """
+
+    def calc(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+        return cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(first, second, None)
+
     previous = grey(0)
     for index in range(1, count):
         current = grey(index)
-        flows = (estimator.calc(previous, current, None), estimator.calc(current, previous, None))
+        flows = (calc(previous, current), calc(current, previous))
         yield tuple(torch.from_numpy(flow).permute(2, 0, 1).contiguous() for flow in flows)
         previous = current
 
@@ -554,8 +562,8 @@ def _grey_frames(
         raise ShapeError(f"{name} has shape {shape} but {other}; they must describe the same frames")
     if shape[0] < 2:
         raise InputError(f"{name} has {shape[0]} frame; optical flow needs at least 2 frames")
-    if max(shape[1:3]) < DIS_MIN_SIDE:
-        raise ShapeError(f"{name} are {shape[1]}x{shape[2]} (HxW); DIS needs a side of {DIS_MIN_SIDE} px or more")
+    if min(shape[1:3]) < DIS_MIN_SIDE:
+        raise ShapeError(f"{name} are {shape[1]}x{shape[2]} (HxW); DIS needs both sides of {DIS_MIN_SIDE} px or more")
 
     def grey(index: int) -> np.ndarray:
         image = _to_tensor(frames[index], name, allow_bool=False).to(torch.float64)

@@ -30,6 +30,7 @@ from .hub import resolve_checkpoint
 from .inputs import known_length, stereo_pairs
 from .network import RAFT, BiDAStereoNet
 from .ops import Padding
+from .precision import check_precision
 from .schedule import Schedule, make_schedule
 from .streaming import WindowOptions, run_schedule
 from .typing import Disparity, DisparityVideo, FramePairs, Video
@@ -313,6 +314,7 @@ class StereoVideoModel:
         carry_state: bool | None = None,
         schedule: str | None = None,
         flow: str | FlowBackend | None = None,
+        precision: str = "fp32",
         progress: bool | ProgressCallback | None = None,
     ) -> Iterator[tuple[int, Disparity]]:
         """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
@@ -326,7 +328,7 @@ class StereoVideoModel:
         Settings are checked before any frame is read; see :meth:`predict` for their meaning
         and defaults (those left ``None`` take the checkpoint's recommendation).
         """
-        plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow)
+        plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow, precision)
         return self._stream(left, right, plan, options, backend, progress)
 
     def _stream(
@@ -367,6 +369,7 @@ class StereoVideoModel:
         carry_state: bool | None = None,
         schedule: str | None = None,
         flow: str | FlowBackend | None = None,
+        precision: str = "fp32",
         progress: bool | ProgressCallback | None = None,
     ) -> DisparityResult:
         """Disparity of every frame of a stereo video, ``result.disparity`` ``[T, H, W]``.
@@ -385,9 +388,13 @@ class StereoVideoModel:
         * ``schedule``: ``"stream"`` (overlapping windows, shared work; the default) or
           ``"official"`` (the authors' windowing exactly, ``window`` being their ``kernel_size``).
         * ``flow``: a backend name or instance for this call (default: the model's).
+        * ``precision``: ``"fp32"`` (the exact function, default), ``"bf16"`` (CPU and CUDA, about
+          twice as fast on CPUs with AVX-512 BF16) or ``"fp16"`` (CUDA, MPS): the convolutions and
+          correlation products run in that type, coordinates and accumulators in float32, and
+          the output is float32 either way (docs/precision.md).
         * ``progress``: ``True`` for a tqdm bar, or a callable ``(frames_done, total_or_None)``.
         """
-        plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow)
+        plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow, precision)
         start = time.perf_counter()
         frames = [disparity for _, disparity in self._stream(left, right, plan, options, backend, progress)]
         elapsed = time.perf_counter() - start
@@ -398,6 +405,7 @@ class StereoVideoModel:
             "carry_state": options.carry_state,
             "schedule": plan.name,
             "flow": backend.name,
+            "precision": options.precision,
             "device": str(self.device),
         }
         return DisparityResult(torch.stack(frames), settings, elapsed)
@@ -410,6 +418,7 @@ class StereoVideoModel:
         carry_state: bool | None,
         schedule: str | None,
         flow: str | FlowBackend | None,
+        precision: str,
     ) -> tuple[Schedule, WindowOptions, FlowBackend]:
         """Fill in the settings not given, then validate every one before any work.
 
@@ -418,7 +427,10 @@ class StereoVideoModel:
             self.recommended, iters=iters, window=window, overlap=overlap, carry_state=carry_state, schedule=schedule
         )
         iters, plan, carry_state = check_settings(**chosen)
-        options = WindowOptions(iters, share_between_windows=plan.name == "stream", carry_state=carry_state)
+        check_precision(precision, self.device)
+        options = WindowOptions(
+            iters, share_between_windows=plan.name == "stream", carry_state=carry_state, precision=precision
+        )
         backend = self.flow if flow is None else self._flow_backend(flow)
         return plan, options, backend
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from jaxtyping import Float, Shaped
+from jaxtyping import Float, Real, Shaped
 from torch import Tensor
 
 
@@ -37,11 +37,17 @@ def bilinear_sample(
     Convention: coords are ``(x, y)`` absolute pixel positions; bilinear, zeros outside,
     ``align_corners=True``; normalised as ``2x / max(W - 1, 1) - 1`` (likewise y), which equals
     the authors' samplers wherever theirs is defined and stays finite for sides of length 1.
+    Coordinates should be float32 (in bf16 a coordinate of 300 is good only to 2 px): an image of
+    a reduced type is then sampled in float32 and the result returned in the image's type.
     """
     height, width = image.shape[-2:]
     x, y = coords.unbind(-1)
     grid = torch.stack((2 * x / max(width - 1, 1) - 1, 2 * y / max(height - 1, 1) - 1), dim=-1)
-    return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    if image.dtype == grid.dtype:
+        return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    with torch.autocast(image.device.type, enabled=False):
+        sampled = F.grid_sample(image.to(grid.dtype), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return sampled.to(image.dtype)
 
 
 def warp(
@@ -60,25 +66,83 @@ def warp(
 
 def local_correlation(
     left: Float[Tensor, "batch channels height width"],
-    right: Float[Tensor, "batch channels height width"],
+    right: Float[Tensor, "batch group_channels height width"],
     window: tuple[int, int],
 ) -> Float[Tensor, "batch offsets height width"]:
     """Channel-mean correlation of ``left`` with ``right`` shifted over a ``window = (h, w)``.
 
     Returns ``[N, h * w, H, W]``; channel ``i * w + j`` is ``mean_c left(p) * right(p + (j - w//2, i - h//2))``
     (offsets row-major, dy outer). ``right`` is padded by replication, so shifts past the border
-    repeat the edge. Spec section 4.
+    repeat the edge. Spec section 4. ``right`` may hold ``G`` groups of ``left``'s channel count
+    (``[N, G * C, H, W]``): each is correlated with ``left``, giving ``G * h * w`` channels in group
+    order. ``right`` is cast to ``left``'s type. In float32 (and 64) this is the authors'
+    computation, product by product; in a reduced type the dot products are matrix products
+    (:func:`banded_correlation`), which add up in float32 and run ~4x faster.
     """
+    channels = left.shape[1]
+    if right.shape[1] % channels:
+        raise ValueError(f"right has {right.shape[1]} channels, not a multiple of left's {channels}")
+    right = right.to(left.dtype)
+    if left.dtype in (torch.bfloat16, torch.float16):
+        return banded_correlation(left, right, window)
     win_h, win_w = window
     pad_y, pad_x = win_h // 2, win_w // 2
     height, width = left.shape[-2:]
-    padded = F.pad(right, (pad_x, pad_x, pad_y, pad_y), mode="replicate")
-    channels = [
-        (left * padded[:, :, dy : dy + height, dx : dx + width]).mean(dim=1, keepdim=True)
-        for dy in range(win_h)
-        for dx in range(win_w)
-    ]
-    return torch.cat(channels, dim=1)
+    out = []
+    for group in right.split(channels, dim=1):
+        padded = F.pad(group, (pad_x, pad_x, pad_y, pad_y), mode="replicate")
+        out += [
+            (left * padded[:, :, dy : dy + height, dx : dx + width]).mean(dim=1, keepdim=True)
+            for dy in range(win_h)
+            for dx in range(win_w)
+        ]
+    return torch.cat(out, dim=1)
+
+
+def banded_correlation(
+    left: Float[Tensor, "batch channels height width"],
+    right: Float[Tensor, "batch group_channels height width"],
+    window: tuple[int, int],
+    block: int = 16,
+) -> Float[Tensor, "batch offsets height width"]:
+    """:func:`local_correlation` as batched matrix products (same result up to summation order).
+
+    Each row of ``left`` is cut into ``block``-pixel pieces; a piece times the ``block + w - 1``
+    right pixels it can meet gives every product it needs (and some it does not) in one matmul,
+    whose diagonal band is the correlation. Every group of ``right`` shares the pieces of ``left``.
+    """
+    win_h, win_w = window
+    pad_y, pad_x = win_h // 2, win_w // 2
+    batch, channels, height, width = left.shape
+    groups = right.shape[1] // channels
+    pieces = -(-width // block)
+    spare = pieces * block - width  # zero columns that make the width a multiple of ``block``
+    span = block + 2 * pad_x
+    rows = left.permute(0, 2, 3, 1)  # [N, H, W, C]
+    if spare:
+        rows = F.pad(rows, (0, 0, 0, spare))
+    rows = rows.reshape(batch * height * pieces, block, channels)
+    out = []
+    for group in right.split(channels, dim=1):
+        padded = _replicate_pad_channels_last(group, pad_y, pad_x, pad_x + spare)  # [N, H + 2 pad_y, W', C]
+        for dy in range(win_h):
+            bands = padded[:, dy : dy + height].unfold(2, span, block)  # [N, H, pieces, C, span]
+            products = torch.matmul(rows, bands.reshape(batch * height * pieces, channels, span))
+            # products[piece, x, x + j] is left pixel x against right pixel x + j - pad_x.
+            diagonal = products.as_strided((batch * height * pieces, block, win_w), (block * span, span + 1, 1))
+            out.append(diagonal.reshape(batch, height, pieces * block, win_w)[:, :, :width])
+    correlation = torch.stack(out, dim=3).reshape(batch, height, width, groups * win_h * win_w) / channels
+    return correlation.permute(0, 3, 1, 2)
+
+
+def _replicate_pad_channels_last(x: Tensor, pad_y: int, left: int, right: int) -> Tensor:
+    """``x [N, C, H, W]`` padded by edge replication, as ``[N, H + 2 pad_y, W + left + right, C]``
+    (one copy: concatenating views of the edges is much faster than ``F.pad`` in reduced types)."""
+    x = x.permute(0, 2, 3, 1)
+    x = torch.cat([x[:, :, :1].expand(-1, -1, left, -1), x, x[:, :, -1:].expand(-1, -1, right, -1)], dim=2)
+    if pad_y:
+        x = torch.cat([x[:, :1].expand(-1, pad_y, -1, -1), x, x[:, -1:].expand(-1, pad_y, -1, -1)], dim=1)
+    return x
 
 
 def convex_upsample(
@@ -90,9 +154,11 @@ def convex_upsample(
     ``k`` (3x3, row-major) for sub-pixel ``(i, j)``; softmax over the 9. Flow values are scaled by
     ``rate`` (they become pixels of the finer grid). Output ``[N, 2, rate * h, rate * w]`` with
     output pixel ``(rate * y + i, rate * x + j)`` from sub-cell ``(i, j)`` of cell ``(y, x)``.
+    The softmax and the combination run in float32 whatever the mask's type; the output has
+    the flow's type.
     """
     batch, _, height, width = flow.shape
-    weights = torch.softmax(mask.view(batch, 1, 9, rate, rate, height, width), dim=2)
+    weights = torch.softmax(mask.view(batch, 1, 9, rate, rate, height, width).float(), dim=2).to(flow.dtype)
     neighbours = F.unfold(rate * flow, kernel_size=3, padding=1).view(batch, 2, 9, 1, 1, height, width)
     upsampled = (weights * neighbours).sum(dim=2)  # [N, 2, rate_i, rate_j, h, w]
     return upsampled.permute(0, 1, 4, 2, 5, 3).reshape(batch, 2, rate * height, rate * width)
@@ -136,12 +202,12 @@ class Padding:
     def padded_size(self, height: int, width: int) -> tuple[int, int]:
         return height + self.top + self.bottom, width + self.left + self.right
 
-    def pad(self, x: Shaped[Tensor, "*leading height width"]) -> Shaped[Tensor, "*leading padded_height padded_width"]:
+    def pad(self, x: Real[Tensor, "*leading height width"]) -> Real[Tensor, "*leading padded_height padded_width"]:
         """Pad the last two dimensions of ``x`` (any leading dims) by replicating the border."""
         if self.top == self.bottom == self.left == self.right == 0:
             return x
         lead = x.shape[:-2]
-        flat = x.reshape(-1, 1, *x.shape[-2:]) if x.dim() != 4 else x
+        flat = x.reshape(-1, 1, *x.shape[-2:])  # any leading dims, empty ones included
         padded = F.pad(flat, (self.left, self.right, self.top, self.bottom), mode="replicate")
         return padded.reshape(*lead, *padded.shape[-2:])
 

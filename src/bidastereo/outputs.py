@@ -99,7 +99,9 @@ class PredictionWriter:
     ``settings`` are recorded in :data:`MANIFEST_NAME` before the first file. Without
     ``viz_max``, the colour scale is fixed from the first ``scale_frames`` frames, which are
     held back until then. Use it as a context manager: a normal exit writes the held frames
-    and finishes the video; an exception discards the unfinished video.
+    and finishes the video; an exception discards the unfinished video. ``folder_ready``: the
+    folder was prepared already (:meth:`prepare_folder`, by another process), and other writers
+    may be writing other frames into it, so this one only writes its files.
     """
 
     def __init__(
@@ -110,6 +112,7 @@ class PredictionWriter:
         *,
         existing: ExistingPolicy,
         scale_frames: int,
+        folder_ready: bool = False,
     ) -> None:
         self.folder = folder
         self.options = options
@@ -120,6 +123,7 @@ class PredictionWriter:
         self.files_written = 0
         self.files_kept = 0
         self._prepared = False
+        self._folder_ready = folder_ready
         self._held: list[tuple[int, str, np.ndarray, np.ndarray | None]] = []
         self._video: VideoWriter | None = None
 
@@ -279,10 +283,28 @@ class PredictionWriter:
         self.files_written += 1
 
     def _prepare(self) -> None:
-        """Create the folders, record the settings and open the video, before the first file."""
+        """Prepare the folder (unless it is ready) and open the video, before the first file."""
         if self._prepared:
             return
         self._prepared = True
+        self.prepare_folder()
+        if "mp4" in self.options.visualisations:
+            if self.existing == "keep" and self.video_path.is_file():
+                self.files_kept += 1
+            else:
+                self._video = VideoWriter(
+                    self.video_path, self.options.viz_fps, overwrite=self.existing == "overwrite"
+                )
+
+    def prepare_folder(self) -> None:
+        """Create the folders, apply the policy to earlier outputs and record the settings.
+
+        Runs before the first file; ``predict-many`` runs it once per job, before the job's
+        segments write into the folder in parallel.
+        """
+        if self._folder_ready:
+            return
+        self._folder_ready = True
         subfolders = {subfolder for subfolder, _ in self._per_frame_kinds()}
         if self.options.ply_frames:
             subfolders.add("pointcloud")
@@ -298,13 +320,6 @@ class PredictionWriter:
         if not (self.existing == "keep" and self.manifest_path.is_file()):
             with AtomicFile(self.manifest_path, overwrite=self.existing == "overwrite") as output:
                 output.temporary_path.write_text(json.dumps(self.settings, indent=2) + "\n", encoding="utf-8")
-        if "mp4" in self.options.visualisations:
-            if self.existing == "keep" and self.video_path.is_file():
-                self.files_kept += 1
-            else:
-                self._video = VideoWriter(
-                    self.video_path, self.options.viz_fps, overwrite=self.existing == "overwrite"
-                )
 
     def _remove_earlier_outputs(self) -> None:
         """--overwrite: delete every output of an earlier run, of any kind, before the first write.

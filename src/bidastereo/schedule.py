@@ -55,7 +55,7 @@ from __future__ import annotations
 import abc
 import operator
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, SupportsIndex
 
 from .errors import InputError
 
@@ -299,7 +299,7 @@ class OfficialSchedule(Schedule):
 _SCHEDULES: tuple[str, ...] = (StreamSchedule.name, OfficialSchedule.name)
 
 
-def make_schedule(name: str, window: int, overlap: int | None = None) -> Schedule:
+def make_schedule(name: str, window: SupportsIndex, overlap: SupportsIndex | None = None) -> Schedule:
     """The schedule ``name`` (``"stream"`` or ``"official"``) with windows of ``window`` frames.
 
     ``"stream"`` needs ``window >= 1`` and ``0 <= overlap < window``; ``overlap=None`` means
@@ -311,14 +311,14 @@ def make_schedule(name: str, window: int, overlap: int | None = None) -> Schedul
         window_size = _integer(window, "window")
         if overlap is None:
             overlap = max(1, window_size // 5) if window_size > 1 else 0
-        return StreamSchedule(window_size, overlap)
+        return StreamSchedule(window_size, _integer(overlap, "overlap"))
     if name == OfficialSchedule.name:
         if overlap is not None:
             raise InputError(
                 f"the 'official' schedule has no overlap setting (its windows overlap by half "
                 f"the kernel), got overlap={overlap!r}; leave it None"
             )
-        return OfficialSchedule(window)
+        return OfficialSchedule(_integer(window, "window"))
     valid = ", ".join(repr(valid_name) for valid_name in _SCHEDULES)
     raise InputError(f"unknown schedule {name!r}; valid names: {valid}")
 

@@ -18,6 +18,7 @@ from torch import Tensor
 from .flow.base import FlowBackend, check_flow_output
 from .network import BiDAStereoNet
 from .ops import Padding
+from .precision import autocast
 from .schedule import Schedule, Window
 
 
@@ -28,6 +29,7 @@ class WindowOptions:
     iters: int
     share_between_windows: bool  # reuse features and flows of shared frames (stream schedule)
     carry_state: bool  # start shared frames from the previous window's motion state
+    precision: str = "fp32"  # arithmetic of the networks (bidastereo.precision); outputs are float32
     frames_per_batch: int = 8  # frames encoded together by the feature network
 
 
@@ -65,14 +67,15 @@ class _WindowRunner:
             self.features.clear()
             self.flows.clear()
             self.flow.reset()
-        self._encode([f for f in dict.fromkeys(frames) if f not in self.features])
-        left = torch.cat([self.features[f][0] for f in frames])
-        right = torch.cat([self.features[f][1] for f in frames])
-        forward, backward = self._pair_flows(frames)
-        initial_state = self._initial_state(frames, left.shape[-2:])
-        output = self.network.refine(
-            left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state
-        )
+        with autocast(self.options.precision, self.device):
+            self._encode([f for f in dict.fromkeys(frames) if f not in self.features])
+            left = torch.cat([self.features[f][0] for f in frames])
+            right = torch.cat([self.features[f][1] for f in frames])
+            forward, backward = self._pair_flows(frames)
+            initial_state = self._initial_state(frames, left.shape[-2:])
+            output = self.network.refine(
+                left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state
+            )
         if self.options.carry_state:
             for position, frame in enumerate(frames):
                 self.states[frame] = output.motion_state_1_16[position : position + 1]

@@ -25,7 +25,6 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import get_args
@@ -41,6 +40,7 @@ from .flow.base import check_flow_output
 from .io.atomic import AtomicFile, write_bytes_atomically
 from .io.ground_truth import DisparityFormat
 from .network import BiDAStereoNet
+from .precision import PRECISIONS, autocast
 from .synthetic import SceneOptions, generate_clip
 
 logger = logging.getLogger(__name__)
@@ -56,7 +56,6 @@ CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "train.log"
 RECIPE_NAME = "recipe.json"
 BEST_NAME = "best.pt"
-PRECISIONS = ("fp32", "bf16", "fp16")
 
 
 @dataclass(frozen=True)
@@ -157,7 +156,7 @@ class SyntheticClips:
 
     def __init__(self, recipe: Recipe) -> None:
         self.recipe = recipe
-        self.options = SceneOptions(height=recipe.height, width=recipe.width, frames=recipe.clip_frames, **recipe.scene)
+        self.options = _scene_options(recipe, recipe.clip_frames)
         if recipe.seed + recipe.steps * recipe.batch_size >= HELD_OUT_SEEDS:
             raise InputError(f"training seeds would reach the held-out seeds ({HELD_OUT_SEEDS} and above)")
 
@@ -168,11 +167,17 @@ class SyntheticClips:
 
 def validation_batches(recipe: Recipe) -> list[Batch]:
     """The run's fixed held-out clips (seeds from :data:`VALIDATION_SEED`), one per batch."""
-    options = SceneOptions(height=recipe.height, width=recipe.width, frames=recipe.frames, **recipe.scene)
+    options = _scene_options(recipe, recipe.frames)
     return [
         clips_to_batch([generate_clip(VALIDATION_SEED + k, options)], recipe.max_disparity)
         for k in range(recipe.validation_clips)
     ]
+
+
+def _scene_options(recipe: Recipe, frames: int) -> SceneOptions:
+    """The recipe's scene at its crop size; JSON lists in ``recipe.scene`` become SceneOptions' tuples."""
+    scene = {name: tuple(value) if isinstance(value, list) else value for name, value in recipe.scene.items()}
+    return SceneOptions(height=recipe.height, width=recipe.width, frames=frames, **scene)
 
 
 def clips_to_batch(clips: Sequence, max_disparity: float) -> Batch:
@@ -336,18 +341,6 @@ def _epe(prediction: Tensor, disparity: Tensor, valid: Tensor) -> float:
     return float(error[mask].mean()) if mask.any() else float("nan")
 
 
-def autocast(device: torch.device, precision: str):
-    """The autocast context of ``precision`` on ``device`` (a clear error where it cannot run)."""
-    if precision == "fp32":
-        return nullcontext()
-    if precision == "fp16" and device.type != "cuda":
-        raise InputError(f"precision 'fp16' needs a CUDA device (got {device.type}); use 'bf16' or 'fp32'")
-    if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
-        raise InputError("precision 'bf16' is not supported by this GPU; use 'fp16' or 'fp32'")
-    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
-    return torch.autocast(device.type, dtype=dtype)
-
-
 # ----------------------------------------------------------------------------- the run
 @dataclass
 class TrainingState:
@@ -366,7 +359,9 @@ class Trainer:
         self.recipe = recipe
         self.folder = Path(folder)
         self.device = torch.device(device)
-        autocast(self.device, recipe.precision)  # fail now, not at the first step
+        if recipe.precision == "fp16" and self.device.type != "cuda":  # its loss scaler is CUDA's
+            raise InputError(f"training in precision 'fp16' needs a CUDA device (got {self.device.type}); use 'bf16' or 'fp32'")
+        autocast(recipe.precision, self.device)  # fail now, not at the first step
         self.config = recipe.model_config()
         if recipe.precision == "bf16" and self.device.type == "cpu" and recipe.frames < self.config.stereo.gru_kernel:
             logger.warning(
@@ -473,7 +468,7 @@ class Trainer:
         batch = self.data.batch(state.step)
         batch = Batch(*(t.to(self.device) for t in (batch.left, batch.right, batch.disparity, batch.valid)))
         state.network.train()
-        with autocast(self.device, recipe.precision):
+        with autocast(recipe.precision, self.device):
             loss, epe = batch_loss(state.network, self.backend, batch, recipe)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"training loss became {float(loss.detach())} at step {state.step}; lower the learning rate")
@@ -502,7 +497,7 @@ class Trainer:
             return float("nan")
         network = self.state.network.eval()
         errors = []
-        with autocast(self.device, self.recipe.precision):
+        with autocast(self.recipe.precision, self.device):
             for batch in self.validation:
                 output = window_predictions(
                     network, self.backend, batch.left.to(self.device), batch.right.to(self.device), self.recipe.iters, all_predictions=False

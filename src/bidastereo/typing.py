@@ -2,8 +2,10 @@
 
 Annotations document, the boundary checks: :mod:`bidastereo.inputs` validates what users pass
 and :func:`bidastereo.flow.base.check_flow_output` what flow backends return, each with a clear
-error. Dimension names: ``frames`` (T), ``pairs`` (consecutive pairs, usually T - 1),
-``height``/``width`` (of the grid the tensor lives on), ``batch_frames`` (b * T, video-major).
+error. The test suite also checks every annotation at run time (``BIDASTEREO_TYPECHECK=1``).
+Dimension names: ``frames`` (T), ``pairs`` (consecutive pairs, usually T - 1),
+``height``/``width`` (of the grid the tensor lives on; ``height//4`` is a quarter of the
+``height`` of another argument), ``batch_frames`` (b * T, video-major).
 """
 
 from __future__ import annotations
@@ -41,10 +43,13 @@ Disparity = Float32[Tensor, "height width"]
 DisparityVideo = Float32[Tensor, "frames height width"]
 #: Flows of consecutive pairs at 1/4 resolution, (x, y) pixels of that grid.
 PairFlows = Float32[Tensor, "pairs 2 quarter_height quarter_width"]
+#: The same, next to the ``Images`` they were computed from (what a flow backend returns).
+QuarterFlows = Float32[Tensor, "pairs 2 height//4 width//4"]
 #: Sequence tensors of the network, ``[b * T, C, h, w]``.
 Features = Float[Tensor, "batch_frames channels height width"]
 Field = Float[Tensor, "batch 2 height width"]
 
 __all__ = [
-    "Disparity", "DisparityVideo", "Features", "Field", "Frame", "FramePairs", "Image", "Images", "PairFlows", "Video",
+    "Disparity", "DisparityVideo", "Features", "Field", "Frame", "FramePairs", "Image", "Images", "PairFlows",
+    "QuarterFlows", "Video",
 ]

@@ -178,6 +178,7 @@ def test_invalid_options_are_refused(options: dict[str, object]) -> None:
         DISFlow(**options)
 
 
+@pytest.mark.outside_annotations
 def test_invalid_arguments_are_refused() -> None:
     frames = as_frames(textured_image(seed=11), textured_image(seed=12))
     backend = DISFlow()

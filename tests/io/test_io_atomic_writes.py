@@ -84,6 +84,7 @@ def test_failure_midway_keeps_the_original(tmp_path: Path) -> None:
 
 def test_atomic_file_keeps_extension_and_refuses_bad_destinations(tmp_path: Path) -> None:
     output = AtomicFile(tmp_path / "frame.png")
+    output.open()
     assert output.temporary_path.suffix == ".png" and output.temporary_path.name.startswith(".")
     output.discard()
     assert list(tmp_path.iterdir()) == []
@@ -106,9 +107,48 @@ def test_file_created_meanwhile_is_not_overwritten(tmp_path: Path) -> None:
 def test_remove_stale_temporaries_deletes_only_atomic_file_leftovers(tmp_path):
     from bidastereo.io import AtomicFile, remove_stale_temporaries
 
-    leftover = AtomicFile(tmp_path / "frame.npy").temporary_path  # as if the process had been killed
+    leftover = AtomicFile(tmp_path / "frame.npy").open()  # as if the process had been killed
     keep = [tmp_path / ".hidden", tmp_path / ".frame.notatmp.tmp.npy", tmp_path / "frame.npy.tmp"]
     for path in keep:
         path.write_bytes(b"x")
     assert remove_stale_temporaries(tmp_path) == [leftover]
     assert not leftover.exists() and all(path.exists() for path in keep)
+
+
+def test_remove_stale_temporaries_of_chosen_stems_only(tmp_path: Path) -> None:
+    """A writer sharing a folder with others removes only the leftovers of its own files."""
+    from bidastereo.io import remove_stale_temporaries
+
+    mine = [AtomicFile(tmp_path / name).open() for name in ("frame_000003.npy", "frame.7.pfm")]
+    others = AtomicFile(tmp_path / "frame_000004.npy").open()
+    assert sorted(remove_stale_temporaries(tmp_path, stems={"frame_000003", "frame.7"})) == sorted(mine)
+    assert others.exists() and not any(path.exists() for path in mine)
+
+
+def test_no_temporary_file_exists_before_the_with_block(tmp_path: Path) -> None:
+    """Created in the constructor, it would leak if Ctrl-C came before ``with`` took over."""
+    output = AtomicFile(tmp_path / "frame.npy")
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(InputError, match="no temporary file yet"):
+        output.temporary_path
+    with output:
+        assert [path.name for path in tmp_path.iterdir()] == [output.temporary_path.name]
+        output.temporary_path.write_bytes(b"data")
+    assert [path.name for path in tmp_path.iterdir()] == ["frame.npy"]
+
+
+def test_interrupt_right_after_creating_the_temporary_file_removes_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from bidastereo.io import atomic
+
+    def interrupted_close(descriptor: int) -> None:  # the file exists now; Ctrl-C arrives
+        real_close(descriptor)
+        raise KeyboardInterrupt
+
+    real_close = atomic.os.close
+    monkeypatch.setattr(atomic.os, "close", interrupted_close)
+    with pytest.raises(KeyboardInterrupt):
+        with AtomicFile(tmp_path / "frame.pfm"):
+            pytest.fail("the block must not run")
+    assert list(tmp_path.iterdir()) == []

@@ -161,6 +161,7 @@ def test_pfm_reader_refuses_malformed_files(tmp_path: Path) -> None:
         write_pfm(tmp_path / "four.pfm", np.zeros((2, 2, 4)))
 
 
+@pytest.mark.outside_annotations
 def test_read_disparity_dispatches_and_names_problems(tmp_path: Path) -> None:
     write_png16_disparity(tmp_path / "a.png", np.full((2, 3), 4.25))
     np.testing.assert_array_equal(read_disparity(tmp_path / "a.png", "png16"), 4.25)

@@ -136,6 +136,7 @@ def test_resize_uses_area_when_shrinking_and_linear_when_growing(tmp_path: Path)
     np.testing.assert_array_equal(large, expected)
 
 
+@pytest.mark.outside_annotations
 @pytest.mark.parametrize("resize", [(0, 4), (4,), "4x4", (4.0, 4), (True, 4)])
 def test_bad_resize_is_refused(tmp_path: Path, resize: object) -> None:
     left_dir, right_dir = make_folders(tmp_path, ["1.png"])

@@ -138,6 +138,7 @@ class OddWidthCapture:
         pass
 
 
+@pytest.mark.outside_annotations
 def test_side_by_side_odd_width_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = tmp_path / "odd.mp4"
     path.write_bytes(b"stand-in")
@@ -178,6 +179,17 @@ def test_video_writer_leaves_nothing_when_abandoned(tmp_path: Path) -> None:
     dropped.write(left_frames(1)[0])
     del dropped
     gc.collect()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_video_writer_creates_its_temporary_file_with_the_first_frame(tmp_path: Path) -> None:
+    """Not in the constructor: an interrupt between it and the first frame would leak the file."""
+    writer = VideoWriter(tmp_path / "out.mp4")
+    assert list(tmp_path.iterdir()) == []
+    writer.write(left_frames(1)[0])
+    (temporary,) = tmp_path.iterdir()
+    assert temporary.name.startswith(".out.") and temporary.suffix == ".mp4"
+    writer.discard()
     assert list(tmp_path.iterdir()) == []
 
 

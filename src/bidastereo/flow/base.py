@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from ..errors import FlowBackendError
-from ..typing import Images, PairFlows
+from ..typing import Images, PairFlows, QuarterFlows
 
 
 class FlowBackend(abc.ABC):
@@ -44,7 +44,7 @@ class FlowBackend(abc.ABC):
     @abc.abstractmethod
     def compute(
         self, frames: Images, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
-    ) -> tuple[PairFlows, PairFlows]:
+    ) -> tuple[QuarterFlows, QuarterFlows]:
         """Return ``(forward, backward)`` flows of the requested consecutive pairs."""
 
     def reset(self) -> None:

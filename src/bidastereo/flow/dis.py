@@ -23,6 +23,7 @@ from torch import Tensor
 
 from ..errors import InputError, ShapeError
 from ..ops import resize_flow
+from ..typing import Images, QuarterFlows
 from .base import FlowBackend
 
 #: OpenCV's DIS presets, by name: each trades accuracy for speed.
@@ -32,7 +33,8 @@ PRESETS: dict[str, int] = {
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
 
-#: DIS refuses images with both sides under 12 pixels; working images keep at least this.
+#: Frames and working images have both sides of at least this: OpenCV's DIS refuses images with
+#: both sides under 12 pixels and crashes the process on some thin ones (13x40, 16x2 with OpenCV 5.1).
 MIN_WORKING_SIDE = 16
 
 #: ITU-R BT.601 luma weights of (R, G, B), as OpenCV's ``COLOR_RGB2GRAY`` uses.
@@ -80,15 +82,23 @@ class DISFlow(FlowBackend):
             )
         self.preset = preset
         self.working_scale = working_scale
-        self._estimator = cv2.DISOpticalFlow_create(PRESETS[preset])
-        if finest_scale is not None:
-            self._estimator.setFinestScale(finest_scale)
-        if variational_refinement_iterations is not None:
-            self._estimator.setVariationalRefinementIterations(variational_refinement_iterations)
+        self._finest_scale = finest_scale
+        self._variational_refinement_iterations = variational_refinement_iterations
+
+    def _estimator(self) -> cv2.DISOpticalFlow:
+        """A new OpenCV estimator for each flow: a reused one carries state from call to call (OpenCV
+        5.1 can return another flow for the same images the second time), so a pair's flow would
+        depend on what was computed before it."""
+        estimator = cv2.DISOpticalFlow_create(PRESETS[self.preset])
+        if self._finest_scale is not None:
+            estimator.setFinestScale(self._finest_scale)
+        if self._variational_refinement_iterations is not None:
+            estimator.setVariationalRefinementIterations(self._variational_refinement_iterations)
+        return estimator
 
     def compute(
-        self, frames: Tensor, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
-    ) -> tuple[Tensor, Tensor]:
+        self, frames: Images, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
+    ) -> tuple[QuarterFlows, QuarterFlows]:
         """Return ``(forward, backward)`` flows of the pairs ``(i, i + 1)`` for ``i`` in ``pairs``."""
         _, height, width = _check_inputs(frames, pairs, frame_ids)
         results = self._compute_pairs(frames, pairs)
@@ -109,8 +119,8 @@ class DISFlow(FlowBackend):
 
         flows = []
         for i in pairs:
-            flows.append(self._estimator.calc(grey_images[i + 1], grey_images[i], None))  # forward
-            flows.append(self._estimator.calc(grey_images[i], grey_images[i + 1], None))  # backward
+            flows.append(self._estimator().calc(grey_images[i + 1], grey_images[i], None))  # forward
+            flows.append(self._estimator().calc(grey_images[i], grey_images[i + 1], None))  # backward
         working_flows = torch.from_numpy(np.stack(flows)).permute(0, 3, 1, 2)
         # Working pixels -> full-resolution pixels -> 1/4-resolution pixels (spec section 1).
         units = torch.tensor([width / working_width, height / working_height], dtype=torch.float32)
@@ -123,6 +133,11 @@ def _check_inputs(frames: Tensor, pairs: Sequence[int], frame_ids: Sequence[int]
     if frames.ndim != 4 or frames.shape[1] != 3:
         raise ShapeError(f"DIS flow expects frames of shape [T, 3, H, W], got {tuple(frames.shape)}")
     num_frames, _, height, width = frames.shape
+    if min(height, width) < MIN_WORKING_SIDE:
+        raise ShapeError(
+            f"DIS flow needs frames of at least {MIN_WORKING_SIDE}x{MIN_WORKING_SIDE} pixels, got {height}x{width} "
+            "(the model pads frames to at least 32)"
+        )
     bad_pairs = [i for i in pairs if not 0 <= i < num_frames - 1]
     if bad_pairs:
         raise InputError(

@@ -13,8 +13,10 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from ..errors import ShapeError
 from ..network.raft import RAFT, CorrelationPyramid, EncodedFrames
-from ..ops import resize_flow
+from ..ops import resize, resize_flow
+from ..typing import Images, QuarterFlows
 from .base import FlowBackend
 
 
@@ -25,15 +27,20 @@ class RAFTFlow(FlowBackend):
     larger is faster on a GPU and costs memory ``~ pairs * (H W / 64)^2`` for the volumes.
     ``cached_frames`` is how many frame encodings are kept between calls, under their
     ``frame_ids``; an entry is reused only for the same pixels, so one backend can serve several
-    interleaved videos.
+    interleaved videos. ``scale`` < 1 runs RAFT on frames resized by that factor (sides rounded
+    to multiples of 8, at least 128 px or the frame's side) for speed: ``scale=0.5`` costs about
+    a quarter of the time, and the flows lose detail (docs/precision.md).
     """
 
     name = "raft"
 
-    def __init__(self, network: RAFT, *, pairs_per_batch: int = 4, cached_frames: int = 2) -> None:
+    def __init__(self, network: RAFT, *, pairs_per_batch: int = 4, cached_frames: int = 2, scale: float = 1.0) -> None:
         if pairs_per_batch < 1:
             raise ValueError(f"pairs_per_batch must be at least 1, got {pairs_per_batch}")
+        if not 0 < scale <= 1:
+            raise ValueError(f"scale must be in (0, 1], got {scale}")
         self.network = network.eval()
+        self.scale = scale
         self.pairs_per_batch = pairs_per_batch
         self.cached_frames = cached_frames
         self._encodings: OrderedDict[int, tuple[Tensor, EncodedFrames]] = OrderedDict()  # id -> (image, encoding)
@@ -50,9 +57,16 @@ class RAFTFlow(FlowBackend):
 
     @torch.inference_mode()
     def compute(
-        self, frames: Tensor, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
-    ) -> tuple[Tensor, Tensor]:
+        self, frames: Images, pairs: Sequence[int], *, frame_ids: Sequence[int] | None = None
+    ) -> tuple[QuarterFlows, QuarterFlows]:
         height, width = frames.shape[-2:]
+        config = self.network.config
+        minimum = config.upsample_rate * 2 ** (config.corr_levels - 1)  # the coarsest level keeps a pixel
+        if min(height, width) < minimum:
+            raise ShapeError(
+                f"RAFT flow needs frames of at least {minimum}x{minimum} pixels for its {config.corr_levels}-level "
+                f"correlation pyramid, got {height}x{width} (the model pads frames to config.min_padded_size)"
+            )
         size = (height // 4, width // 4)
         if not pairs:
             empty = frames.new_zeros((0, 2, *size))
@@ -67,7 +81,7 @@ class RAFTFlow(FlowBackend):
             reverse = volume.permute(0, 3, 4, 1, 2)  # second -> first: the same dot products
             sources = _stack([first, second])
             pyramid = self.network.pyramid(torch.cat([volume, reverse]))
-            flows = resize_flow(self.network.refine(sources, pyramid), size, 0.25)
+            flows = _to_quarter_grid(self.network.refine(sources, pyramid), size)
             backward.append(flows[: len(batch)])  # RAFT(R[i], R[i+1])
             forward.append(flows[len(batch) :])  # RAFT(R[i+1], R[i])
         return torch.cat(forward).float(), torch.cat(backward).float()
@@ -84,7 +98,7 @@ class RAFTFlow(FlowBackend):
                 missing.append(position)
         for start in range(0, len(missing), 2 * self.pairs_per_batch):
             chunk = missing[start : start + 2 * self.pairs_per_batch]
-            batch = self.network.encode(frames[chunk])
+            batch = self.network.encode(self._resized(frames[chunk]))
             self.frames_encoded += len(chunk)
             for offset, position in enumerate(chunk):
                 found[position] = _select(batch, offset)
@@ -95,6 +109,24 @@ class RAFTFlow(FlowBackend):
             while len(self._encodings) > self.cached_frames:
                 self._encodings.popitem(last=False)
         return found
+
+    def _resized(self, frames: Tensor) -> Tensor:
+        """``frames`` at the size RAFT runs at (themselves for ``scale=1``)."""
+        if self.scale == 1:
+            return frames
+
+        def side(length: int) -> int:
+            return max(min(length, 128), 8 * round(length * self.scale / 8))
+
+        return resize(frames, (side(frames.shape[-2]), side(frames.shape[-1])))
+
+
+def _to_quarter_grid(flows: Tensor, size: tuple[int, int]) -> Tensor:
+    """Flows of RAFT's grid resized to ``size`` (1/4 of the padded frame), values rescaled per axis."""
+    scale_x, scale_y = size[1] / flows.shape[-1], size[0] / flows.shape[-2]
+    if scale_x == scale_y:
+        return resize_flow(flows, size, scale_x)
+    return resize(flows, size) * torch.tensor([scale_x, scale_y], dtype=flows.dtype, device=flows.device).view(1, 2, 1, 1)
 
 
 def _select(batch: EncodedFrames, index: int) -> EncodedFrames:

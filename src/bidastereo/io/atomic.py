@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import re
 import secrets
+from collections.abc import Collection
 from pathlib import Path
 from types import TracebackType
 
@@ -20,8 +21,8 @@ from ..errors import InputError, OutputExistsError
 PathLike = str | os.PathLike[str]
 
 
-#: What :meth:`AtomicFile._create_temporary_file` names its files.
-_TEMPORARY_NAME = re.compile(r"\..+\.[0-9a-f]{12}\.tmp(\.[^.]+)?")
+#: What :meth:`AtomicFile.open` names its files.
+_TEMPORARY_NAME = re.compile(r"\.(?P<stem>.+)\.[0-9a-f]{12}\.tmp(\.[^.]+)?")
 
 
 def check_output_path(path: Path, *, overwrite: bool) -> None:
@@ -37,29 +38,47 @@ def check_output_path(path: Path, *, overwrite: bool) -> None:
 class AtomicFile:
     """A temporary file next to ``path`` that becomes ``path`` on :meth:`commit`.
 
-    Used as a context manager, it commits when the block ends normally and discards the
-    temporary file when the block raises. The temporary name starts with a dot and keeps the
-    destination's extension, so encoders that pick a format from the name (OpenCV) still work.
+    Used as a context manager, it creates the temporary file when the block is entered,
+    commits when the block ends normally and discards the temporary file when the block
+    raises. Without ``with``, call :meth:`open` first. The temporary name starts with a dot and
+    keeps the destination's extension, so encoders that pick a format from the name (OpenCV)
+    still work.
+
+    The constructor only checks the destination: a temporary file created there would leak
+    if a signal (Ctrl-C) arrived between the constructor and the ``with`` block.
     """
 
     def __init__(self, path: PathLike, *, overwrite: bool = False) -> None:
         self.path = Path(path)
         self.overwrite = overwrite
         check_output_path(self.path, overwrite=overwrite)
-        self.temporary_path = self._create_temporary_file()
+        self._temporary: Path | None = None
         self._finished = False
 
-    def _create_temporary_file(self) -> Path:
-        """Create an empty, uniquely named file next to the destination (mode from the umask)."""
-        while True:
-            name = f".{self.path.stem}.{secrets.token_hex(6)}.tmp{self.path.suffix}"
-            candidate = self.path.with_name(name)
+    @property
+    def temporary_path(self) -> Path:
+        """The temporary file to fill; it exists once the ``with`` block (or :meth:`open`) began."""
+        if self._temporary is None:
+            raise InputError(f"the output '{self.path}' has no temporary file yet: enter its `with` block or call open()")
+        return self._temporary
+
+    def open(self) -> Path:
+        """Create the empty, uniquely named temporary file (mode from the umask); returns its path."""
+        if self._finished:
+            raise InputError(f"the output '{self.path}' was already committed or discarded")
+        while self._temporary is None:
+            candidate = self.path.with_name(f".{self.path.stem}.{secrets.token_hex(6)}.tmp{self.path.suffix}")
             try:
-                descriptor = os.open(candidate, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+                os.close(os.open(candidate, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+                self._temporary = candidate
             except FileExistsError:
                 continue
-            os.close(descriptor)
-            return candidate
+            except BaseException:
+                # An interrupt raised just after the file was created must not leave it behind;
+                # the random name is this call's own, so nothing else is deleted.
+                candidate.unlink(missing_ok=True)
+                raise
+        return self._temporary
 
     def commit(self) -> Path:
         """Flush the temporary file to disk and rename it onto the destination; returns it."""
@@ -83,11 +102,17 @@ class AtomicFile:
         return self.path
 
     def discard(self) -> None:
-        """Delete the temporary file; the destination is left as it was."""
+        """Delete the temporary file, if any; the destination is left as it was."""
         self._finished = True
-        self.temporary_path.unlink(missing_ok=True)
+        if self._temporary is not None:
+            self._temporary.unlink(missing_ok=True)
 
     def __enter__(self) -> AtomicFile:
+        try:
+            self.open()
+        except BaseException:  # `with` calls no __exit__ when __enter__ raises
+            self.discard()
+            raise
         return self
 
     def __exit__(
@@ -102,15 +127,17 @@ class AtomicFile:
             self.discard()
 
 
-def remove_stale_temporaries(folder: PathLike) -> list[Path]:
+def remove_stale_temporaries(folder: PathLike, stems: Collection[str] | None = None) -> list[Path]:
     """Delete the temporary files that :class:`AtomicFile` left in ``folder`` when a process was killed.
 
-    Only names of its own pattern (``.STEM.<12 hex digits>.tmp.EXT``) are touched; returns them.
-    Call it only when no other process is writing into ``folder``.
+    Only names of its own pattern (``.STEM.<12 hex digits>.tmp.EXT``) are touched, and with
+    ``stems`` only those of destinations named ``STEM.EXT`` for a ``STEM`` in it; returns them.
+    Call it only when no other process is writing into ``folder`` (files of those stems).
     """
     removed = []
     for path in Path(folder).glob(".*.tmp*"):
-        if _TEMPORARY_NAME.fullmatch(path.name) and path.is_file():
+        match = _TEMPORARY_NAME.fullmatch(path.name)
+        if match and (stems is None or match["stem"] in stems) and path.is_file():
             path.unlink(missing_ok=True)
             removed.append(path)
     return removed

@@ -1,7 +1,7 @@
 """Writing RGB frames (colourised disparity, say) to a video file with OpenCV, atomically.
 
-Frames go to a hidden temporary file next to the destination; :meth:`VideoWriter.close`
-renames it onto the destination once the container is finalised. A writer that is abandoned
+Frames go to a hidden temporary file next to the destination, created with the first frame;
+:meth:`VideoWriter.close` renames it onto the destination once the container is finalised. A writer that is abandoned
 because of an exception (inside a ``with`` block) deletes the temporary file, so no truncated
 video is ever left under the destination name.
 """
@@ -54,7 +54,7 @@ class VideoWriter:
         size = (image.shape[0], image.shape[1])
         if self._writer is None:
             self._writer = cv2.VideoWriter(
-                str(self._output.temporary_path),
+                str(self._output.open()),
                 cv2.VideoWriter_fourcc(*self.codec),
                 self.fps,
                 (size[1], size[0]),

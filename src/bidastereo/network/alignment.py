@@ -41,12 +41,11 @@ class TripleFrameCorrelation:
 
     def __init__(self, left: Tensor, right_bank: tuple[Tensor, Tensor, Tensor]) -> None:
         self.left = left
-        self.bank = torch.cat(right_bank, dim=1)  # one sampling pass for the three groups
-        self.groups = len(right_bank)
+        # One sampling pass for the three groups, in float32 (sampling is; a reduced-type bank is cast once here).
+        self.bank = torch.cat(right_bank, dim=1).float()
 
     def __call__(self, disparity: Tensor, window: tuple[int, int]) -> Tensor:
         """``disparity [bT, 2, h, w]`` (its y is ignored: epipolar search along x) -> correlation."""
         grid = coordinate_grid(*disparity.shape[-2:], device=disparity.device, dtype=disparity.dtype)
         coords = torch.stack((grid[0] + disparity[:, 0], grid[1].expand_as(disparity[:, 0])), dim=-1)
-        sampled = bilinear_sample(self.bank, coords).chunk(self.groups, dim=1)
-        return torch.cat([local_correlation(self.left, group, window) for group in sampled], dim=1)
+        return local_correlation(self.left, bilinear_sample(self.bank, coords), window)

@@ -51,7 +51,9 @@ class BiDAStereoNet(nn.Module):
         self.fnet = ResidualEncoder(stereo.encoder, "instance", last_stride=1, shortcut_always=True)
         self.update_block = MotionPropagationUpdate(stereo)
 
-    def encode(self, images: Float[Tensor, "batch 3 height width"]) -> Features:
+    def encode(
+        self, images: Float[Tensor, "batch 3 height width"]
+    ) -> Float[Tensor, "batch channels height//4 width//4"]:
         """RGB frames in ``[0, 255]`` ``[N, 3, H, W]`` -> features ``[N, 256, H/4, W/4]``, frame by frame."""
         return self.fnet(2 * (images / 255.0) - 1.0)
 
@@ -67,7 +69,7 @@ class BiDAStereoNet(nn.Module):
         frames: int,
         iters: int,
         *,
-        initial_motion_state: Float[Tensor, "batch_frames state height_16 width_16"] | None = None,
+        initial_motion_state: Float[Tensor, "batch_frames state height//4 width//4"] | None = None,
         all_predictions: bool = False,
     ) -> CascadeOutput:
         """The cascade 1/16 -> 1/8 -> 1/4 with ``iters // 2``, ``iters // 2`` and ``iters`` iterations.
@@ -79,7 +81,7 @@ class BiDAStereoNet(nn.Module):
         coarse, middle, fine = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames)
         full_size = (4 * left_features.shape[-2], 4 * left_features.shape[-1])
         predictions: list[Tensor] | None = [] if all_predictions else None
-        disparity = torch.zeros_like(coarse.hidden[:, :2])
+        disparity = torch.zeros_like(coarse.hidden[:, :2], dtype=torch.float32)  # an accumulator: float32 always
         # 1/16: upsampled disparity u is at 1/4 resolution (x4 to full); 1/8: at 1/2 (x2); 1/4: full.
         upsampled, state = self._run_scale(coarse, iters // 2, disparity, initial_motion_state, frames, predictions, full_size)
         state_1_16 = state

@@ -31,12 +31,13 @@ class CorrelationPyramid:
         batch, height, width = volume.shape[:3]
         self.batch, self.height, self.width = batch, height, width
         self.radius = radius
-        level = volume.reshape(batch * height * width, 1, *volume.shape[3:])
+        # Looked up at float32 coordinates, so kept in float32 (the products may be of a reduced type).
+        level = volume.reshape(batch * height * width, 1, *volume.shape[3:]).float()
         self.levels = [level]
         for _ in range(levels - 1):
             level = F.avg_pool2d(level, 2, stride=2)
             self.levels.append(level)
-        offsets = torch.arange(-radius, radius + 1, dtype=volume.dtype, device=volume.device)
+        offsets = torch.arange(-radius, radius + 1, dtype=level.dtype, device=volume.device)
         # offset[a, b] = (x shift a - r, y shift b - r): the checkpoints' channel order is a * (2r+1) + b.
         ox, oy = torch.meshgrid(offsets, offsets, indexing="ij")
         self.offsets = torch.stack((ox, oy), dim=-1)[None]  # [1, 2r+1, 2r+1, 2]
@@ -76,7 +77,8 @@ class MotionEncoder(nn.Module):
     def forward(self, flow: Tensor, corr: Tensor) -> Tensor:
         cor = F.relu(self.convc2(F.relu(self.convc1(corr))))
         flo = F.relu(self.convf2(F.relu(self.convf1(flow))))
-        return torch.cat([F.relu(self.conv(torch.cat([cor, flo], dim=1))), flow], dim=1)
+        motion = F.relu(self.conv(torch.cat([cor, flo], dim=1)))
+        return torch.cat([motion, flow.to(motion.dtype)], dim=1)
 
 
 class SeparableConvGRU(nn.Module):

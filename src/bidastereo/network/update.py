@@ -46,7 +46,7 @@ class MotionEncoder(nn.Module):
         flo = F.relu(self.convf2(F.relu(self.convf1(disparity))))
         out = F.relu(self.conv(torch.cat([cor, flo, from_previous, from_next, state], dim=1)))
         motion, new_state = out.split([self.config.motion_dim - 2, self.config.motion_state_dim], dim=1)
-        return torch.cat([motion, disparity], dim=1), new_state
+        return torch.cat([motion, disparity.to(motion.dtype)], dim=1), new_state
 
 
 class SeparableConvGRU3D(nn.Module):
@@ -71,6 +71,11 @@ class SeparableConvGRU3D(nn.Module):
                 self.add_module(f"conv{gate}{suffix}", nn.Conv3d(channels, hidden_dim, size, padding=pad))
 
     def forward(self, hidden: Tensor, x: Tensor) -> Tensor:
+        if hidden.dtype in (torch.bfloat16, torch.float16):
+            # oneDNN's reduced-type 3D convolutions run ~1.25x faster on channels-last inputs (the
+            # temporal ones 2.3x); float32 keeps the default layout and with it the exact sums.
+            hidden = hidden.contiguous(memory_format=torch.channels_last_3d)
+            x = x.contiguous(memory_format=torch.channels_last_3d)
         for suffix in ("1", "2", "3"):  # horizontal, vertical, temporal
             hx = torch.cat([hidden, x], dim=1)
             z = torch.sigmoid(getattr(self, f"convz{suffix}")(hx))

@@ -1,0 +1,209 @@
+"""``bidastereo.distributed`` without a cluster: importing it without Ray, manifests, and the
+segment plan that makes a long video split across workers equal one sequential run.
+
+The tests that run a Ray cluster are in ``test_distributed_ray.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from model_helpers import random_clip, tiny_model
+
+from bidastereo import cli
+from bidastereo.distributed import Job, Segment, plan_segments, read_manifest
+from bidastereo.errors import InputError, ReadError
+from bidastereo.io import StereoFrameFolders, write_rgb_png
+from bidastereo.schedule import make_schedule, plan
+
+#: Runs Python with ``ray`` unimportable, as in an installation without the extra.
+WITHOUT_RAY = "import sys; sys.modules['ray'] = None\n"
+
+
+def run_python(code: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
+
+
+# --------------------------------------------------------------------------------- without Ray
+def test_the_library_and_its_cli_do_not_import_ray():
+    result = run_python(
+        "import sys, bidastereo, bidastereo.cli, bidastereo.distributed\n"
+        "assert 'ray' not in sys.modules, 'ray was imported'\n"
+    )
+    assert result.returncode == 0, result.stderr
+
+
+def test_running_without_ray_is_one_clear_error(tmp_path: Path):
+    manifest = tmp_path / "jobs.csv"
+    manifest.write_text("left,right,out\nsbs.mp4,,out\n")
+    result = run_python(
+        WITHOUT_RAY + "from bidastereo import cli\n"
+        f"raise SystemExit(cli.main(['predict-many', {str(manifest)!r}, '--checkpoint', 'bidastereo-compact']))\n"
+    )
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        'bidastereo: error: bidastereo.distributed runs on Ray, which is not installed: pip install "bidastereo[ray]"'
+    ]
+    api = run_python(
+        WITHOUT_RAY + "from bidastereo.distributed import Job, predict_many\n"
+        "predict_many([Job('l', 'r', 'o')], 'bidastereo-compact')\n"
+    )
+    assert 'RayNotInstalledError: bidastereo.distributed runs on Ray, which is not installed: pip install "bidastereo[ray]"' in api.stderr
+
+
+def test_options_are_checked_before_any_cluster_starts():
+    with pytest.raises(InputError, match="--depth and --ply need --focal"):
+        from bidastereo.distributed import predict_many
+
+        predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", depth=True)
+    with pytest.raises(InputError, match="argument --iters: expected an even integer >= 2, got '3'"):
+        predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", iters=3)
+    with pytest.raises(InputError, match="unrecognized arguments: --colour blue"):
+        predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", colour="blue")
+    with pytest.raises(InputError, match="one viz.mp4 cannot be written"):
+        predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", viz=["mp4"], segment_frames=10)
+    with pytest.raises(InputError, match="--viz png needs --viz-max"):
+        predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", viz="png", segment_frames=10)
+
+
+# --------------------------------------------------------------------------------- manifests
+def test_csv_and_json_manifests_give_the_same_jobs(tmp_path: Path):
+    (tmp_path / "lists").mkdir()
+    csv_manifest = tmp_path / "lists" / "jobs.csv"
+    csv_manifest.write_text("left,right,out\nscene/left,scene/right,out/scene\n\n/videos/sbs.mp4,,/results/sbs\n")
+    json_manifest = tmp_path / "lists" / "jobs.json"
+    json_manifest.write_text(
+        json.dumps(
+            [
+                {"out": "out/scene", "left": "scene/left", "right": "scene/right"},
+                {"left": "/videos/sbs.mp4", "right": None, "out": "/results/sbs"},
+            ]
+        )
+    )
+    folder = (tmp_path / "lists").resolve()
+    expected = [
+        Job(folder / "scene/left", folder / "scene/right", folder / "out/scene"),
+        Job(Path("/videos/sbs.mp4"), None, Path("/results/sbs")),
+    ]
+    assert read_manifest(csv_manifest) == expected
+    assert read_manifest(json_manifest) == expected
+    reordered = tmp_path / "lists" / "reordered.csv"
+    reordered.write_text("out,left,right\nout/scene,scene/left,scene/right\n")
+    assert read_manifest(reordered) == expected[:1]
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "message"),
+    [
+        ("jobs.csv", "left,out\na,b\n", "line 1: the header must name the columns left,right,out, got 'left,out'"),
+        ("jobs.csv", "left,right,out\na,b,c\nd,e\n", "line 3: 2 fields, the header has 3"),
+        ("jobs.csv", "left,right,out\na,b,c\n,e,f\n", "line 3: 'left' is empty"),
+        ("jobs.csv", "left,right,out\na,b,\n", "line 2: 'out' is empty"),
+        ("jobs.csv", "left,right,out\na,b,same\nc,d,same\n", "line 3: 'out' is '"),
+        ("jobs.csv", "left,right,out\n", "lists no jobs"),
+        ("jobs.json", '[{"left": "a", "out": "b"}, {"left": 3, "out": "c"}]', "item 2: 'left' must be a path"),
+        ("jobs.json", '[{"left": "a", "out": "b", "rigth": "c"}]', "item 1: unknown key 'rigth'"),
+        ("jobs.json", '[{"left": "a"}]', "item 1: 'out' is empty"),
+        ("jobs.json", '{"left": "a", "out": "b"}', "must hold a JSON list of objects"),
+        ("jobs.json", "[{", "is not valid JSON"),
+    ],
+)
+def test_malformed_manifest_is_one_error_naming_row_and_field(tmp_path: Path, name: str, text: str, message: str):
+    manifest = tmp_path / name
+    manifest.write_text(text)
+    with pytest.raises(InputError) as raised:
+        read_manifest(manifest)
+    assert str(raised.value).startswith(f"manifest '{manifest}'") and message in str(raised.value)
+
+
+def test_malformed_manifest_on_the_command_line_is_one_line_and_status_2(tmp_path: Path, capsys):
+    manifest = tmp_path / "jobs.csv"
+    manifest.write_text("left,right,out\na,b,\n")
+    assert cli.main(["predict-many", str(manifest), "--checkpoint", "bidastereo-compact"]) == 2
+    assert capsys.readouterr().err == f"bidastereo: error: manifest '{manifest}' line 2: 'out' is empty\n"
+    with pytest.raises(ReadError, match="does not exist"):
+        read_manifest(tmp_path / "missing.csv")
+
+
+# --------------------------------------------------------------------------------- segments
+SCHEDULES = [("stream", 4, 1), ("stream", 5, 2), ("stream", 20, 4), ("stream", 6, 0), ("official", 4, None), ("official", 6, None)]
+
+
+@pytest.mark.parametrize(("name", "window", "overlap"), SCHEDULES)
+@pytest.mark.parametrize("total", [7, 23, 61, 100])
+@pytest.mark.parametrize("segment_frames", [1, 9, 30])
+def test_segments_write_every_frame_once_from_windows_of_the_sequential_run(
+    name: str, window: int, overlap: int | None, total: int, segment_frames: int
+):
+    schedule = make_schedule(name, window, overlap)
+    steps = plan(schedule, total)
+    segments = plan_segments(schedule, total, segment_frames)
+    written = [frame for segment in segments for frame in segment.written]
+    assert written == list(range(total))
+    assert [segment.last for segment in segments] == [False] * (len(segments) - 1) + [True]
+    emitted_by = {window.frames[slot]: window.frames for window, emitted in steps for slot in emitted}
+    for segment in segments:
+        assert segment.start <= segment.written.start and segment.written.stop <= segment.stop <= total
+        assert segment.start in {window.start for window, _ in steps}  # on the sequential run's grid
+        for part_window, emitted in plan(schedule, segment.stop - segment.start):
+            frames = tuple(frame + segment.start for frame in part_window.frames)
+            for slot in emitted:
+                if frames[slot] in segment.written:
+                    assert frames == emitted_by[frames[slot]]
+    if len(segments) > 1:
+        assert min(len(segment.written) for segment in segments) >= segment_frames / 2
+
+
+@pytest.mark.parametrize(
+    ("name", "window", "overlap", "flow"),
+    [("stream", 5, 1, "dis"), ("stream", 9, 3, "raft"), ("official", 4, None, "dis")],
+)
+def test_segments_equal_the_unsplit_carry_free_run_bit_for_bit(name: str, window: int, overlap: int | None, flow: str):
+    model = tiny_model()
+    left, right = random_clip(frames=30, height=40, width=48, seed=3)
+    settings = {"iters": 2, "window": window, "overlap": overlap, "schedule": name, "flow": flow, "carry_state": False}
+    whole = dict(model.stream(left, right, **settings))
+    segments = plan_segments(make_schedule(name, window, overlap), 30, 8)
+    assert len(segments) >= 3
+    for segment in segments:
+        part = dict(model.stream(left[segment.start : segment.stop], right[segment.start : segment.stop], **settings))
+        for frame in segment.written:
+            assert torch.equal(part[frame - segment.start], whole[frame]), (segment, frame)
+
+
+def test_a_segment_whose_input_is_shorter_or_longer_than_planned_is_refused(tmp_path: Path):
+    from bidastereo.distributed import _segment_pairs
+
+    left, right = tmp_path / "left", tmp_path / "right"
+    left.mkdir()
+    right.mkdir()
+    image = torch.zeros(8, 8, 3, dtype=torch.uint8).numpy()
+    for index in range(6):
+        write_rgb_png(left / f"{index}.png", image)
+        write_rgb_png(right / f"{index}.png", image)
+    reader = StereoFrameFolders(left, right)
+    assert len(list(_segment_pairs(reader, Segment(2, 6, range(3, 6), last=True), (8, 8)))) == 4
+    with pytest.raises(InputError, match="the input ended after 6 frames"):
+        list(_segment_pairs(reader, Segment(4, 8, range(5, 7), last=False), (8, 8)))
+    with pytest.raises(InputError, match="more frames than the 5 of its header"):
+        list(_segment_pairs(reader, Segment(2, 5, range(3, 5), last=True), (8, 8)))
+
+
+def test_predict_json_records_segments_only_where_they_change_the_values():
+    """Segments restart a carried motion state; with carry_state off they change nothing."""
+    arguments = cli.build_parser().parse_args(
+        ["predict-many", "jobs.csv", "--checkpoint", "bidastereo-compact", "--segment-frames", "500"]
+    )
+    arguments.left, arguments.right = "left", "right"
+    options = cli.output_options(arguments)
+    _, network = cli.network_settings(arguments, cli.checkpoint_metadata("bidastereo-compact"))
+    assert "segment_frames" not in cli.run_settings(arguments, options, "bidastereo-compact", network)
+    carried = {**network, "carry_state": True}
+    assert cli.run_settings(arguments, options, "bidastereo-compact", carried)["segment_frames"] == 500
+    arguments.segment_frames = None
+    assert "segment_frames" not in cli.run_settings(arguments, options, "bidastereo-compact", carried)

@@ -1,0 +1,213 @@
+"""Reduced precision: what stays float32, the primitives' reduced-type paths, the errors, the cost.
+
+fp32 is pinned by the golden tests elsewhere (unchanged by this feature); here bf16 is checked
+against fp32 on the authors' reference weights and on the primitives, and every place the
+network must keep float32 (coordinates, accumulators, the upsampling softmax) is checked.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import hypothesis.strategies as st
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+
+from bidastereo import InputError, RAFTFlow, cli
+from bidastereo.network import RAFT
+from bidastereo.ops import banded_correlation, bilinear_sample, convex_upsample, local_correlation
+from bidastereo.precision import PRECISIONS, autocast, check_precision
+from model_helpers import random_clip, tiny_config, tiny_model
+
+CPU = torch.device("cpu")
+
+
+# ----------------------------------------------------------------------------- the option
+def test_precisions_and_the_devices_that_run_them():
+    assert PRECISIONS == ("fp32", "bf16", "fp16")
+    assert check_precision("fp32", CPU) == torch.float32
+    assert check_precision("bf16", CPU) == torch.bfloat16
+    with pytest.raises(InputError, match="'fp16' needs a CUDA or MPS device"):
+        check_precision("fp16", CPU)
+    with pytest.raises(InputError, match="precision must be one of fp32, bf16, fp16, got 'half'"):
+        check_precision("half", CPU)
+
+
+def test_a_precision_the_device_cannot_run_fails_before_any_frame_is_read():
+    model = tiny_model()
+
+    def frames():
+        raise AssertionError("a frame was read")
+        yield
+
+    with pytest.raises(InputError, match="fp16"):
+        model.predict(frames(), frames(), precision="fp16")
+    with pytest.raises(InputError, match="precision must be one of"):
+        model.stream(frames(), frames(), precision="int8")
+
+
+def test_bf16_output_is_float32_close_to_fp32_and_reported():
+    model = tiny_model()
+    left, right = random_clip(frames=4, height=40, width=52)
+    exact = model.predict(left, right, iters=4, window=3, flow="dis")
+    reduced = model.predict(left, right, iters=4, window=3, flow="dis", precision="bf16")
+    assert reduced.disparity.dtype == torch.float32 and reduced.disparity.shape == exact.disparity.shape
+    assert torch.isfinite(reduced.disparity).all()
+    assert reduced.settings["precision"] == "bf16" and exact.settings["precision"] == "fp32"
+    assert not torch.equal(reduced.disparity, exact.disparity)  # the option really changes the arithmetic
+    assert (reduced.disparity - exact.disparity).abs().max() < 0.05 * exact.disparity.abs().max() + 0.05
+
+
+@pytest.mark.golden
+@pytest.mark.slow
+def test_bf16_on_the_reference_weights_stays_within_a_few_hundredths_of_a_pixel(reference_model, golden_video):
+    """Measured on this CPU: max 0.031 px, mean 0.0054 px (official), 0.029 / 0.0052 (stream)."""
+    for schedule in ("official", "stream"):
+        exact = reference_model.predict(golden_video["left"], golden_video["right"], iters=4, window=4, schedule=schedule)
+        reduced = reference_model.predict(
+            golden_video["left"], golden_video["right"], iters=4, window=4, schedule=schedule, precision="bf16"
+        )
+        error = (reduced.disparity - exact.disparity).abs()
+        assert reduced.disparity.dtype == torch.float32
+        assert error.max() < 0.1 and error.mean() < 0.02, (schedule, float(error.max()), float(error.mean()))
+
+
+# ----------------------------------------------------------------------------- what stays float32
+def test_the_cascade_accumulates_disparity_in_float32_under_autocast():
+    model = tiny_model()
+    network = model.network
+    features = network.encode(torch.rand(4, 3, 64, 64) * 255)
+    flows = torch.zeros(1, 2, 16, 16)
+    with torch.inference_mode(), autocast("bf16", CPU):
+        features = network.encode(torch.rand(4, 3, 64, 64) * 255)
+        assert features.dtype == torch.bfloat16  # the convolutions did run in bf16
+        output = network.refine(features[:2], features[2:], flows, flows, 2, 4, all_predictions=True)
+    assert output.disparity_flow.dtype == torch.float32
+    assert all(prediction.dtype == torch.float32 for prediction in output.predictions)
+
+
+def test_raft_keeps_coordinates_and_its_volume_in_float32_under_autocast():
+    torch.manual_seed(0)
+    raft = RAFT(tiny_config().raft).eval()
+    frames = torch.rand(3, 3, 128, 128) * 255
+    with torch.inference_mode():
+        exact = RAFTFlow(raft).compute(frames, [0, 1])
+        with autocast("bf16", CPU):
+            encoded = raft.encode(frames[:2])
+            pyramid = raft.pyramid(encoded.features[:1].float().new_zeros(1, 16, 16, 16, 16).bfloat16())
+            reduced = RAFTFlow(raft).compute(frames, [0, 1])
+    assert all(level.dtype == torch.float32 for level in pyramid.levels)
+    assert encoded.features.dtype == torch.bfloat16
+    for a, b in zip(exact, reduced):
+        assert b.dtype == torch.float32 and b.shape == a.shape and torch.isfinite(b).all()
+        assert (a - b).abs().max() < 0.05 * a.abs().max() + 0.05
+
+
+def test_convex_upsampling_takes_its_softmax_in_float32():
+    generator = torch.Generator().manual_seed(0)
+    flow = torch.randn(2, 2, 5, 7, generator=generator) * 30
+    mask = (torch.randn(2, 9 * 16, 5, 7, generator=generator) * 4).bfloat16()
+    upsampled = convex_upsample(flow, mask, 4)
+    assert upsampled.dtype == torch.float32
+    assert torch.equal(upsampled, convex_upsample(flow, mask.float(), 4))
+
+
+def test_a_reduced_type_image_is_sampled_at_float32_coordinates():
+    generator = torch.Generator().manual_seed(0)
+    image = (torch.rand(1, 3, 9, 300, generator=generator) * 255).bfloat16()
+    coords = torch.stack(torch.meshgrid(torch.arange(9.0), torch.arange(300.0), indexing="ij")[::-1], dim=-1)[None]
+    coords = coords + 0.25  # a quarter pixel, which bf16 cannot hold at x = 300
+    sampled = bilinear_sample(image, coords)
+    assert sampled.dtype == torch.bfloat16
+    assert torch.equal(sampled, bilinear_sample(image.float(), coords).bfloat16())
+
+
+# ----------------------------------------------------------------------------- correlation
+@settings(max_examples=25, deadline=None)
+@given(
+    channels=st.integers(1, 24),
+    height=st.integers(1, 9),
+    width=st.integers(1, 40),
+    window=st.sampled_from([(1, 9), (3, 3), (1, 1), (5, 3)]),
+    block=st.sampled_from([4, 16]),
+)
+def test_banded_correlation_equals_the_product_by_product_one(channels, height, width, window, block):
+    generator = torch.Generator().manual_seed(channels * 1000 + height * 50 + width)
+    left = torch.randn(2, channels, height, width, generator=generator)
+    right = torch.randn(2, channels, height, width, generator=generator)
+    expected = local_correlation(left, right, window)
+    banded = banded_correlation(left, right, window, block=block)
+    assert banded.shape == expected.shape
+    torch.testing.assert_close(banded, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_a_shifted_image_correlates_best_at_its_shift_in_bf16():
+    generator = torch.Generator().manual_seed(1)
+    right = torch.randn(1, 32, 6, 40, generator=generator)
+    left = torch.roll(right, shifts=-3, dims=-1)  # left(x) = right(x + 3): offset +3 of the 1x9 window
+    correlation = local_correlation(left.bfloat16(), right.bfloat16(), (1, 9))
+    assert correlation.dtype == torch.bfloat16
+    assert (correlation[..., :36].float().argmax(dim=1) == 4 + 3).all()
+
+
+def test_reduced_type_correlation_is_closer_to_float64_than_a_bf16_elementwise_mean():
+    generator = torch.Generator().manual_seed(2)
+    left, right = (torch.randn(2, 256, 8, 24, generator=generator) for _ in range(2))
+    exact = local_correlation(left.double(), right.double(), (1, 9))
+    reduced = local_correlation(left.bfloat16(), right.bfloat16(), (1, 9)).double()
+    # bf16 inputs round to 3 significant digits; the sums of their products are exact to float32
+    inputs_rounded = local_correlation(left.bfloat16().double(), right.bfloat16().double(), (1, 9))
+    assert (reduced - inputs_rounded).abs().max() < 4e-3 * inputs_rounded.abs().max()
+    assert (reduced - exact).abs().max() < 0.05 * exact.abs().max()
+
+
+# ----------------------------------------------------------------------------- RAFT at a lower resolution
+def test_raft_at_half_resolution_returns_quarter_grid_flows():
+    torch.manual_seed(0)
+    raft = RAFT(tiny_config().raft).eval()
+    frames = torch.rand(3, 3, 256, 320) * 255
+    full = RAFTFlow(raft)
+    half = RAFTFlow(raft, scale=0.5)
+    assert half._resized(frames).shape[-2:] == (128, 160)
+    assert full._resized(frames) is frames
+    assert RAFTFlow(raft, scale=0.25)._resized(frames).shape[-2:] == (128, 128)  # never below 128 px
+    forward, backward = half.compute(frames, [0, 1])
+    assert forward.shape == backward.shape == (2, 2, 64, 80)
+    assert forward.dtype == torch.float32 and torch.isfinite(forward).all()
+    for scale in (0.0, 1.5, -1):
+        with pytest.raises(ValueError, match="scale must be in"):
+            RAFTFlow(raft, scale=scale)
+
+
+def test_raft_flows_of_a_translation_keep_their_size_at_half_resolution():
+    """Per-axis rescaling: a flow of the small grid becomes pixels of the quarter grid."""
+    from bidastereo.flow.raft import _to_quarter_grid
+
+    flows = torch.ones(1, 2, 96, 160)  # (1, 1) px on a 96x160 grid...
+    quarter = _to_quarter_grid(flows, (64, 80))  # ...is (0.5, 2/3) px on the 64x80 grid
+    torch.testing.assert_close(quarter[0, 0], torch.full((64, 80), 0.5))
+    torch.testing.assert_close(quarter[0, 1], torch.full((64, 80), 64 / 96))
+
+
+# ----------------------------------------------------------------------------- the command line
+def test_cli_precision_bf16_is_recorded_and_fp16_on_cpu_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    from bidastereo.io import write_rgb_png
+
+    left, right = random_clip(frames=3, height=40, width=48)
+    for side, frames in (("left", left), ("right", right)):
+        (tmp_path / side).mkdir()
+        for index, frame in enumerate(frames):
+            write_rgb_png(tmp_path / side / f"{index:04d}.png", frame.permute(1, 2, 0).numpy())
+    common = [str(tmp_path / "left"), str(tmp_path / "right"), "--checkpoint", "bidastereo-compact", "--iters", "2",
+              "--window", "2"]
+    assert cli.main(["predict", *common, "--out", str(tmp_path / "fp16"), "--precision", "fp16"]) == 2
+    assert "'fp16' needs a CUDA or MPS device" in capsys.readouterr().err
+    assert not (tmp_path / "fp16").exists()
+    assert cli.main(["predict", *common, "--out", str(tmp_path / "bf16"), "--precision", "bf16"]) == 0
+    settings_used = json.loads((tmp_path / "bf16" / "predict.json").read_text())
+    assert settings_used["precision"] == "bf16"
+    disparity = np.load(tmp_path / "bf16" / "disparity" / "0000.npy")
+    assert disparity.dtype == np.float32 and np.isfinite(disparity).all()
