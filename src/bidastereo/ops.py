@@ -137,7 +137,7 @@ def banded_correlation(
 
 def _replicate_pad_channels_last(x: Tensor, pad_y: int, left: int, right: int) -> Tensor:
     """``x [N, C, H, W]`` padded by edge replication, as ``[N, H + 2 pad_y, W + left + right, C]``
-    (one copy: concatenating views of the edges is much faster than ``F.pad`` in reduced types)."""
+    (the layout the matrix products read; the padding and the move of channels last are one copy)."""
     x = x.permute(0, 2, 3, 1)
     x = torch.cat([x[:, :, :1].expand(-1, -1, left, -1), x, x[:, :, -1:].expand(-1, -1, right, -1)], dim=2)
     if pad_y:
