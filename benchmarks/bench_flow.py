@@ -6,16 +6,20 @@ RAFT in fp32 and bf16, each at full and at half resolution (``RAFTFlow(scale=0.5
 Repetitions alternate between backends and the fastest counts. Run by hand::
 
     python benchmarks/bench_flow.py --frames 9 --height 360 --width 640
+
+``--json`` writes the rows with the arguments and the machine (``bidastereo.machine``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import torch
 
 from bidastereo.flow import DISFlow, RAFTFlow
+from bidastereo.machine import describe_machine, format_machine
 from bidastereo.network import RAFT
 from bidastereo.ops import Padding
 from bidastereo.precision import autocast
@@ -35,6 +39,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--json", help="also write the rows here")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -57,11 +62,20 @@ def main() -> None:
             with autocast(precision, torch.device("cpu")):
                 backend.compute(frames, pairs)
             best[name] = min(best[name], time.perf_counter() - start)
+    machine = describe_machine()
     print(f"{len(pairs)} pairs of {args.height}x{args.width} (padded {tuple(frames.shape[-2:])}), "
           f"{torch.get_num_threads()} threads, best of {args.repeat}")
+    print(f"measured on {format_machine(machine)}")
     print(f"{'backend':<15}{'ms per pair':>12}{'ratio to raft':>15}")
+    rows = []
     for name, seconds in best.items():
         print(f"{name:<15}{1000 * seconds / len(pairs):>12.1f}{seconds / best['raft']:>15.3f}")
+        rows.append({"backend": name, "ms_per_pair": 1000 * seconds / len(pairs),
+                     "ratio_to_raft": seconds / best["raft"]})
+    if args.json:
+        with open(args.json, "w") as file:
+            json.dump({"arguments": {k: v for k, v in vars(args).items() if k != "json"},
+                       "padded": list(frames.shape[-2:]), "machine": machine, "rows": rows}, file, indent=2)
 
 
 if __name__ == "__main__":

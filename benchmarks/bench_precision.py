@@ -7,6 +7,8 @@ precisions, the fastest counts, and ratios are against fp32 of the same schedule
 the same run, so they hold on a noisy machine. Run by hand::
 
     python benchmarks/bench_precision.py --frames 20 --height 256 --width 320 --iters 20 --window 10
+
+``--json`` writes the rows with the arguments and the machine (``bidastereo.machine``).
 """
 
 from __future__ import annotations
@@ -46,6 +48,17 @@ def measure(args: argparse.Namespace) -> dict[str, float]:
     return row
 
 
+def machine(threads: int) -> dict[str, object]:
+    """The machine the rows come from, with the torch threads the runs used (bidastereo.machine)."""
+    import torch
+
+    from bidastereo.machine import describe_machine
+
+    if threads:
+        torch.set_num_threads(threads)
+    return describe_machine()
+
+
 def run_child(args: argparse.Namespace, schedule: str, precision: str) -> dict[str, float]:
     command = [sys.executable, __file__, "--child", "--schedule", schedule, "--precision", precision]
     for name in ("frames", "height", "width", "window", "overlap", "iters", "threads", "device"):
@@ -77,8 +90,12 @@ def main() -> None:
         print(json.dumps(measure(args)))
         return
 
+    from bidastereo.machine import format_machine
+
+    facts = machine(args.threads)
     print(f"{args.frames} frames of {args.height}x{args.width}, window {args.window}, overlap {args.overlap} "
           f"(stream), iters {args.iters}, RAFT flow, full-size network, device {args.device}", flush=True)
+    print(f"measured on {format_machine(facts)}", flush=True)
     configurations = [(s, p) for s in args.schedules for p in args.precisions]
     runs: dict[tuple[str, str], list[dict[str, float]]] = {c: [] for c in configurations}
     for repetition in range(args.repeat):  # alternate, so that load on the machine hits all alike
@@ -100,7 +117,7 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as file:
             json.dump({"arguments": {k: v for k, v in vars(args).items() if k not in ("child", "json")},
-                       "rows": table}, file, indent=2)
+                       "machine": facts, "rows": table}, file, indent=2)
 
 
 if __name__ == "__main__":

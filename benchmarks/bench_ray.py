@@ -15,6 +15,9 @@ repetitions alternate and the fastest counts. The outputs of Ray and of the firs
 at the end (thread counts differ, so they agree up to float rounding, not bit for bit). Run by hand::
 
     python benchmarks/bench_ray.py --videos 4 --frames 20 --height 128 --width 160 --workers 2 --repeat 2
+
+``--json`` writes the rows with the arguments and the machine (``bidastereo.machine``; its
+``torch_threads`` is torch's default here, the threads of each configuration are in its row).
 """
 
 from __future__ import annotations
@@ -42,19 +45,17 @@ def clips(root: Path, args: argparse.Namespace) -> list[Path]:
 def run_sequential(folders: list[Path], out: Path, threads: int) -> dict[str, float]:
     import torch
 
-    from bidastereo import cli
+    from bidastereo.jobs import PredictionJob, load_model, prepare_prediction, run_prediction
 
     torch.set_num_threads(threads)
     start = time.perf_counter()
     model, frames = None, 0
     for folder in folders:
-        arguments = cli.build_parser().parse_args(
-            ["predict", str(folder / "left"), str(folder / "right"), "--checkpoint", "bidastereo-compact",
-             "--out", str(out / folder.name)]
+        prepared = prepare_prediction(
+            PredictionJob(folder / "left", folder / "right", out / folder.name, "bidastereo-compact")
         )
-        prepared = cli.prepare_prediction(arguments)
-        model = model or cli.load_model(prepared)
-        frames += cli.write_predictions(prepared, model)
+        model = model or load_model(prepared)
+        frames += run_prediction(prepared, model).frames_written
     return {"frames": frames, "seconds": time.perf_counter() - start}
 
 
@@ -92,6 +93,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--workers", type=int, default=2, help="Ray workers, and the sequential process's threads")
     parser.add_argument("--repeat", type=int, default=2, help="runs per configuration, alternating; the fastest counts")
+    parser.add_argument("--json", type=Path, help="also write the rows here")
     parser.add_argument("--child", choices=("sequential", "ray"), help=argparse.SUPPRESS)
     parser.add_argument("--threads", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--root", type=Path, help=argparse.SUPPRESS)
@@ -125,8 +127,12 @@ def main() -> None:
                     best[name] = result
         compared, difference = largest_difference(outputs["sequential"], outputs["ray"])
 
+    from bidastereo.machine import describe_machine, format_machine
+
+    machine = describe_machine()
     print(f"{args.videos} clips of {args.frames} frames, {args.height}x{args.width}, bidastereo-compact "
           f"(its recommended settings), {args.workers} CPUs, best of {args.repeat}")
+    print(f"measured on {format_machine(machine)}")
     print(f"{'configuration':<28}{'frames':>8}{'seconds':>10}{'fps':>9}{'ratio':>8}{'ratio to 1 thread':>19}")
     fps = {name: result["frames"] / result["seconds"] for name, result in best.items()}
     for name, (_, _, label) in configurations.items():
@@ -135,6 +141,14 @@ def main() -> None:
     print(f"Ray: cluster start {best['ray']['cluster_seconds']:.1f} s (not counted), model loaded "
           f"{best['ray']['model_loads']} times; outputs against the first configuration: {compared} files, "
           f"largest |difference| {difference:.2e} px (1 against {args.workers} threads: float rounding)")
+    if args.json:
+        rows = [{"configuration": label, "threads": threads, **best[name], "fps": fps[name],
+                 "ratio": fps[name] / fps["sequential"], "ratio_to_one_thread": fps[name] / fps["one thread"]}
+                for name, (_, threads, label) in configurations.items()]
+        names = ("videos", "frames", "height", "width", "workers", "repeat")
+        report = {"arguments": {name: getattr(args, name) for name in names}, "machine": machine, "rows": rows,
+                  "compared_files": compared, "largest_difference_px": difference}
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -1,24 +1,33 @@
-"""What a trained checkpoint is worth: accuracy and temporal consistency against OpenCV's SGBM.
+"""What a trained checkpoint is worth, on data it was and was not trained on, against OpenCV's SGBM.
 
-One run measures, on held-out synthetic clips (seeds from ``bidastereo.training.TEST_SEED``,
-never drawn for training or validation):
+One run measures one or more checkpoints (``--checkpoint`` and each ``--compare``) side by side,
+each at its recommended settings (or the best of a settings sweep, ``--sweep-clips``), on:
 
-1. the inference settings, on ``--sweep-clips`` validation clips (seeds from ``SWEEP_SEED``, a
-   set apart from both the training validation clips and the test clips):
-   ``schedule="official"``, ``"stream"`` with ``carry_state`` off and on, each at windows 5, 10
-   and 20; the best (lowest EPE + TEPE) is used below and is what the checkpoint recommends;
-2. the model with those settings (in each of ``--precisions``) next to ``cv2.StereoSGBM`` run frame by frame on the test
-   clips: EPE, bad-1px and TEPE over every pixel (SGBM's invalid pixels count as disparity 0,
-   i.e. as errors of their full disparity), and SGBM's figures on its own valid pixels only;
-3. on real frames without ground truth (``--real``, e.g. ``../shared/real-demo``): the
-   flow-consistency score and the left-right photometric error of the model, SGBM and a zero
-   disparity, over the pixels where SGBM gives a value; and a picture of both disparities.
+1. **held-out**: clips of the training generator, :mod:`bidastereo.synthetic` (seeds from
+   ``bidastereo.training.TEST_SEED``, never drawn for training or validation). This measures
+   interpolation inside the training distribution;
+2. **unseen**: clips of :mod:`bidastereo.raycast`, ray-cast 3D scenes built on another idea
+   (perspective, curved surfaces, shading, a forward-moving camera) that training never draws
+   from. This measures generalization;
+3. **quick-start**: the README's quick-start clip exactly as 0.2.0's ``bidastereo synth demo/``
+   writes it (seed 0, 20 frames of 256x320, :data:`QUICK_START`), a fixed test case;
+4. **real** (``--real``, e.g. ``../shared/real-demo``): frames without ground truth, scored by
+   the left-right photometric error and the flow-consistency (flicker) score over the pixels
+   where SGBM gives a value.
 
-Metrics use the usual denominators (``strict=True``: every valid pixel), not the authors'
-non-zero-error quirk. Run by hand (minutes to an hour on 2 CPU cores)::
+On the sets with ground truth: EPE, bad-1px, TEPE and temporal bad-1px over every pixel, with
+TEPE also split into the frame pairs that straddle a window boundary of the model's schedule
+and the pairs inside a window. SGBM is tuned per set (its block size, by the lowest dense EPE,
+or photometric error on real frames, of the candidates; its disparity range from the set's
+largest disparity) and reported dense (no value = disparity 0) and on its own pixels only.
+Metrics use the usual denominators (``strict=True``), not the authors' non-zero-error quirk.
 
-    python benchmarks/quality.py --checkpoint bidastereo-compact --real ../shared/real-demo \
-        --json benchmarks/results/quality.json --picture docs/images/real_demo.png
+Pictures go to ``--out`` (default ``benchmarks/output``, not committed): the first frame of the
+quick-start clip and of an unseen clip (left frame, ground truth, each model, SGBM) and of the
+real frames. Run by hand, e.g.::
+
+    python benchmarks/quality.py --checkpoint bidastereo-compact --compare runs/compact-0.2.0.safetensors \
+        --real ../shared/real-demo --json benchmarks/results/quality.json
 """
 
 from __future__ import annotations
@@ -33,30 +42,31 @@ import numpy as np
 import torch
 
 from bidastereo import StereoVideoModel
+from bidastereo.machine import describe_machine
 from bidastereo.metrics import flow_consistency_from_frames, photometric_error, sequence_metrics
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.raycast import RaycastOptions, generate_scene_clip
+from bidastereo.schedule import make_schedule, plan
+from bidastereo.synthetic import QUICK_START, SceneOptions, generate_clip
 from bidastereo.training import TEST_SEED, VALIDATION_SEED
 
 #: The settings sweep runs on validation clips at the test size (not the training validation set).
 SWEEP_SEED = VALIDATION_SEED + 1000
+#: Seeds of the unseen (ray-cast) test family.
+UNSEEN_SEED = 0
+#: The README's quick-start clip (``bidastereo.synthetic.QUICK_START``, seed 0), as 0.2.0 wrote it.
+QUICK_START_SEED = 0
+#: SGBM block sizes tried on each set.
+SGBM_BLOCKS = (3, 5, 7, 9)
 
 SUMMARY = {"epe": "epe_mean", "bad1": "epe_bad_1px", "tepe": "temp_epe_mean", "tbad1": "temp_epe_bad_1px"}
 
 
-def sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int) -> np.ndarray:
+# ----------------------------------------------------------------------------- SGBM
+def sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int, block: int = 5) -> np.ndarray:
     """OpenCV's semi-global block matching on one RGB pair; NaN where it gives no value."""
-    block = 5
     matcher = cv2.StereoSGBM_create(
-        minDisparity=0,
-        numDisparities=num_disparities,
-        blockSize=block,
-        P1=8 * 3 * block**2,
-        P2=32 * 3 * block**2,
-        disp12MaxDiff=1,
-        uniquenessRatio=10,
-        speckleWindowSize=100,
-        speckleRange=2,
-        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        minDisparity=0, numDisparities=num_disparities, blockSize=block, P1=8 * 3 * block**2, P2=32 * 3 * block**2,
+        disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
     )
     grey = [cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) for image in (left, right)]
     disparity = matcher.compute(*grey).astype(np.float32) / 16.0
@@ -64,17 +74,47 @@ def sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int) -> np.ndarra
     return disparity
 
 
-def sgbm_video(left: np.ndarray, right: np.ndarray, num_disparities: int) -> np.ndarray:
-    return np.stack([sgbm(l, r, num_disparities) for l, r in zip(left, right)])
+def sgbm_video(left: np.ndarray, right: np.ndarray, num_disparities: int, block: int = 5) -> np.ndarray:
+    return np.stack([sgbm(l, r, num_disparities, block) for l, r in zip(left, right)])
 
 
+def tuned_sgbm(clips: list, num_disparities: int) -> tuple[int, list[np.ndarray]]:
+    """The block size with the lowest dense EPE on ``clips``, and its disparities per clip."""
+    best = None
+    for block in SGBM_BLOCKS:
+        outputs = [sgbm_video(c.left, c.right, num_disparities, block) for c in clips]
+        epe = float(np.mean([scores(np.nan_to_num(o, nan=0.0), c.disparity)["epe"] for o, c in zip(outputs, clips)]))
+        if best is None or epe < best[0]:
+            best = (epe, block, outputs)
+    return best[1], best[2]
+
+
+# ----------------------------------------------------------------------------- scores
 def scores(prediction: np.ndarray, truth: np.ndarray, valid: np.ndarray | None = None) -> dict[str, float]:
     metrics = sequence_metrics(torch.from_numpy(prediction), torch.from_numpy(truth), None if valid is None else torch.from_numpy(valid), strict=True)
     return {short: metrics[key] for short, key in SUMMARY.items()}
 
 
+def boundary_pairs(settings: dict, frames: int) -> np.ndarray:
+    """For each consecutive pair ``(t, t + 1)``: True when the two frames come from different windows."""
+    schedule = make_schedule(settings["schedule"], settings["window"], settings.get("overlap"))
+    owner = np.empty(frames, int)
+    for window, emitted in plan(schedule, frames):
+        owner[list(emitted)] = window.index
+    return owner[:-1] != owner[1:]
+
+
+def temporal_split(prediction: np.ndarray, truth: np.ndarray, boundary: np.ndarray) -> dict[str, float]:
+    """TEPE over the pairs at window boundaries and over the pairs inside windows."""
+    errors = np.abs((prediction[:-1] - prediction[1:]) - (truth[:-1] - truth[1:])).mean(axis=(1, 2))
+    return {
+        "tepe_boundary": float(errors[boundary].mean()) if boundary.any() else float("nan"),
+        "tepe_interior": float(errors[~boundary].mean()) if (~boundary).any() else float("nan"),
+    }
+
+
 def mean_scores(rows: list[dict[str, float]]) -> dict[str, float]:
-    return {key: float(np.mean([row[key] for row in rows])) for key in rows[0]}
+    return {key: float(np.nanmean([row[key] for row in rows])) for key in rows[0]}
 
 
 def table(rows: list[tuple[str, dict[str, float]]], columns: list[str]) -> str:
@@ -91,14 +131,24 @@ def _format(value) -> str:
     return str(value)
 
 
-def held_out_clips(first_seed: int, count: int, args: argparse.Namespace) -> list:
+def _settings_text(settings: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in settings.items()) or "library defaults"
+
+
+# ----------------------------------------------------------------------------- the sets
+def layered_clips(first_seed: int, count: int, args: argparse.Namespace) -> list:
     options = SceneOptions(height=args.size[0], width=args.size[1], frames=args.frames)
     return [generate_clip(first_seed + k, options) for k in range(count)]
 
 
-def settings_sweep(model: StereoVideoModel, args: argparse.Namespace, report: dict) -> dict:
-    """Every schedule / carry_state / window on validation clips; returns the best (lowest EPE + TEPE)."""
-    clips = held_out_clips(SWEEP_SEED, args.sweep_clips, args)
+def unseen_clips(count: int, args: argparse.Namespace) -> list:
+    options = RaycastOptions(height=args.size[0], width=args.size[1], frames=args.frames)
+    return [generate_scene_clip(UNSEEN_SEED + k, options) for k in range(count)]
+
+
+def settings_sweep(model: StereoVideoModel, args: argparse.Namespace) -> tuple[dict, list]:
+    """Every schedule / carry_state / window on validation clips; the best (lowest EPE + TEPE) and all rows."""
+    clips = layered_clips(SWEEP_SEED, args.sweep_clips, args)
     rows = []
     for schedule, carry in (("official", None), ("stream", False), ("stream", True)):
         for window in args.windows:
@@ -106,132 +156,166 @@ def settings_sweep(model: StereoVideoModel, args: argparse.Namespace, report: di
             settings = {"schedule": schedule, "window": window + window % 2 if schedule == "official" else window}
             if schedule == "stream":
                 settings.update(overlap=max(1, window // 5), carry_state=carry)
-            started = time.perf_counter()
             results = [scores(model.predict(c.left, c.right, **settings).disparity.numpy(), c.disparity) for c in clips]
-            elapsed = time.perf_counter() - started
-            rows.append((settings, {**mean_scores(results), "fps": len(clips) * args.frames / elapsed}))
+            rows.append((settings, mean_scores(results)))
             print(f"  {_settings_text(settings)}: " + ", ".join(f"{k} {v:.3f}" for k, v in rows[-1][1].items()), flush=True)
     best = min(rows, key=lambda row: row[1]["epe"] + row[1]["tepe"])[0]
-    report["settings"] = {
-        "clips": len(clips), "seeds_from": SWEEP_SEED, "chosen_by": "lowest EPE + TEPE", "best": best,
-        "rows": [{"setting": _settings_text(n), **n, **v} for n, v in rows],
-    }
-    print(f"\nsettings on {len(clips)} validation clips (seeds {SWEEP_SEED}..), best by EPE + TEPE: {_settings_text(best)}")
-    print(table([(_settings_text(n), v) for n, v in rows], ["epe", "bad1", "tepe", "tbad1", "fps"]) + "\n", flush=True)
-    return best
+    return best, [{"setting": _settings_text(n), **n, **v} for n, v in rows]
 
 
-def synthetic_part(model: StereoVideoModel, settings: dict, args: argparse.Namespace, report: dict) -> None:
-    started = time.perf_counter()
-    clips = held_out_clips(TEST_SEED, args.clips, args)
-    print(f"test set: {args.clips} clips of {args.frames} frames at {args.size[0]}x{args.size[1]} "
-          f"(seeds {TEST_SEED}..{TEST_SEED + args.clips - 1}), generated in {time.perf_counter() - started:.1f} s", flush=True)
+def ground_truth_set(name: str, clips: list, models: dict, settings: dict, precisions: list[str]) -> tuple[dict, dict]:
+    """Every model (each precision) and tuned SGBM on ``clips``; the report and the first frame's maps."""
     largest = max(float(c.disparity.max()) for c in clips)
-    num_disparities = int(16 * np.ceil((largest + 1) / 16))  # SGBM gets the range the test set needs
+    num_disparities = int(16 * np.ceil((largest + 1) / 16))  # SGBM gets the range the set needs
+    started = time.perf_counter()
+    block, classical = tuned_sgbm(clips, num_disparities)
+    sgbm_seconds = (time.perf_counter() - started) / len(SGBM_BLOCKS)
+    frames = sum(c.left.shape[0] for c in clips)
+    rows, first_maps = [], {"left": clips[0].left[0], "ground truth": clips[0].disparity[0]}
+    for label, model in models.items():
+        for precision in precisions:
+            per_clip, seconds = [], 0.0
+            for clip in clips:
+                started = time.perf_counter()
+                result = model.predict(clip.left, clip.right, **settings[label], precision=precision)
+                seconds += time.perf_counter() - started
+                prediction = result.disparity.numpy()
+                boundary = boundary_pairs(result.settings, prediction.shape[0])
+                per_clip.append({**scores(prediction, clip.disparity), **temporal_split(prediction, clip.disparity, boundary)})
+                if clip is clips[0] and precision == precisions[0]:
+                    first_maps[label] = prediction[0]
+            shown = {k: v for k, v in result.settings.items() if k != "precision"}
+            rows.append((f"{label} ({precision})", {**mean_scores(per_clip), "coverage": 1.0, "fps": frames / seconds,
+                                                   "settings": _settings_text(shown)}))
+            print(f"  {name}: {rows[-1][0]} done", flush=True)
+    dense = [np.nan_to_num(o, nan=0.0) for o in classical]
+    # SGBM has no windows: its TEPE is split by the first model's schedule, for comparison.
+    boundary = boundary_pairs(next(iter(settings.values())), clips[0].left.shape[0])
+    coverage = float(np.mean([np.isfinite(o).mean() for o in classical]))
+    rows.append((f"SGBM dense (no value = 0), block {block}, {num_disparities} disparities",
+                 {**mean_scores([{**scores(d, c.disparity), **temporal_split(d, c.disparity, boundary)} for d, c in zip(dense, clips)]),
+                  "coverage": coverage, "fps": frames / sgbm_seconds}))
+    rows.append(("SGBM on its own pixels only",
+                 {**mean_scores([scores(d, c.disparity, np.isfinite(o)) for d, o, c in zip(dense, classical, clips)]), "coverage": coverage}))
+    first_maps["SGBM"] = classical[0][0]
+    print(f"\n{name}: {len(clips)} clips of {clips[0].left.shape[0]} frames at {clips[0].left.shape[1]}x{clips[0].left.shape[2]}")
+    print(table(rows, ["epe", "bad1", "tepe", "tepe_boundary", "tepe_interior", "tbad1", "coverage", "fps"]) + "\n", flush=True)
+    report = {"clips": len(clips), "frames": int(clips[0].left.shape[0]), "size": list(clips[0].left.shape[1:3]),
+              "sgbm_block": block, "sgbm_num_disparities": num_disparities, "rows": [{"method": n, **v} for n, v in rows]}
+    return report, first_maps
 
-    sgbm_dense, sgbm_valid = [], []
-    model_rows: dict[str, list[dict[str, float]]] = {precision: [] for precision in args.precisions}
-    model_seconds = dict.fromkeys(args.precisions, 0.0)
-    sgbm_coverage, sgbm_seconds = [], 0.0
-    for clip in clips:
-        for precision in args.precisions:
-            started = time.perf_counter()
-            result = model.predict(clip.left, clip.right, **settings, precision=precision)
-            model_seconds[precision] += time.perf_counter() - started
-            model_rows[precision].append(scores(result.disparity.numpy(), clip.disparity))
-        started = time.perf_counter()
-        classical = sgbm_video(clip.left, clip.right, num_disparities)
-        sgbm_seconds += time.perf_counter() - started
-        valid = np.isfinite(classical)
-        sgbm_coverage.append(float(valid.mean()))
-        sgbm_dense.append(scores(np.nan_to_num(classical, nan=0.0), clip.disparity))
-        sgbm_valid.append(scores(np.nan_to_num(classical, nan=0.0), clip.disparity, valid))
-    frames = args.clips * args.frames
-    shown = {k: v for k, v in result.settings.items() if k != "precision"}
-    rows = [
-        (f"model ({_settings_text(shown | {'precision': precision})})",
-         {**mean_scores(model_rows[precision]), "coverage": 1.0, "fps": frames / model_seconds[precision]})
-        for precision in args.precisions
-    ] + [
-        (f"SGBM dense (invalid = 0), {num_disparities} disparities", {**mean_scores(sgbm_dense), "coverage": float(np.mean(sgbm_coverage)), "fps": frames / sgbm_seconds}),
-        ("SGBM on its valid pixels only", {**mean_scores(sgbm_valid), "coverage": float(np.mean(sgbm_coverage))}),
-    ]
-    report["synthetic"] = {"clips": args.clips, "frames": args.frames, "size": list(args.size), "seeds_from": TEST_SEED,
-                           "settings": shown, "precisions": args.precisions, "sgbm_num_disparities": num_disparities,
-                           "rows": [{"method": n, **v} for n, v in rows]}
-    print("\n" + table(rows, ["epe", "bad1", "tepe", "tbad1", "coverage", "fps"]) + "\n", flush=True)
 
-
-def _settings_text(settings: dict) -> str:
-    return ", ".join(f"{k} {v}" for k, v in settings.items()) or "library defaults"
-
-
-def real_part(model: StereoVideoModel, settings: dict, args: argparse.Namespace, report: dict) -> None:
+def real_set(folder: Path, models: dict, settings: dict, args: argparse.Namespace) -> tuple[dict, dict]:
     from bidastereo.io import open_stereo
 
-    pairs = list(open_stereo(args.real / "left", args.real / "right"))[: args.real_frames]
+    pairs = list(open_stereo(folder / "left", folder / "right"))[: args.real_frames]
     left = np.stack([p[0] for p in pairs])
     right = np.stack([p[1] for p in pairs])
-    predicted = model.predict(left, right, **settings).disparity.numpy()
-    classical = sgbm_video(left, right, args.real_disparities)
+    best = None
+    for block in SGBM_BLOCKS:  # tuned by the photometric error on its own pixels
+        output = sgbm_video(left, right, args.real_disparities, block)
+        error = photometric_error(left, right, np.nan_to_num(output, nan=0.0), mask=np.isfinite(output)).mean
+        if best is None or error < best[0]:
+            best = (error, block, output)
+    _, block, classical = best
     valid = np.isfinite(classical)
-    candidates = {"model": predicted, "SGBM": np.nan_to_num(classical, nan=0.0), "zero disparity": np.zeros_like(predicted)}
+    candidates = {label: model.predict(left, right, **settings[label]).disparity.numpy() for label, model in models.items()}
+    candidates[f"SGBM (block {block})"] = np.nan_to_num(classical, nan=0.0)
+    candidates["zero disparity"] = np.zeros(left.shape[:3], np.float32)
     rows = []
     for name, disparity in candidates.items():
-        photo = photometric_error(left, right, disparity, mask=valid)
-        consistency = flow_consistency_from_frames(left, disparity, mask=valid)
-        dense_photo = photometric_error(left, right, disparity)
-        rows.append((name, {"photometric": photo.mean, "consistency": consistency.mean, "photometric (all pixels)": dense_photo.mean}))
-    ratio = rows[0][1]["photometric"] / rows[1][1]["photometric"]
-    report["real"] = {"frames": len(pairs), "size": list(left.shape[1:3]), "sgbm_coverage": float(valid.mean()),
-                      "rows": [{"method": n, **v} for n, v in rows], "photometric_ratio_model_to_sgbm": ratio}
-    print(f"real frames: {len(pairs)} of {left.shape[2]}x{left.shape[1]}, SGBM valid on {100 * valid.mean():.1f}% of pixels")
-    print("\n" + table(rows, ["photometric", "consistency", "photometric (all pixels)"]))
-    print(f"model / SGBM photometric error on SGBM's pixels: {ratio:.3f}\n", flush=True)
-    if args.picture:
-        _picture(predicted[0], classical[0], args.picture)
+        rows.append((name, {
+            "photometric": photometric_error(left, right, disparity, mask=valid).mean,
+            "consistency": flow_consistency_from_frames(left, disparity, mask=valid).mean,
+            "photometric (all pixels)": photometric_error(left, right, disparity).mean,
+        }))
+    sgbm_row = rows[len(models)][1]
+    for name, values in rows[: len(models)]:
+        values["photometric / SGBM"] = values["photometric"] / sgbm_row["photometric"]
+        values["consistency / SGBM"] = values["consistency"] / sgbm_row["consistency"]
+    print(f"real: {len(pairs)} frames of {left.shape[2]}x{left.shape[1]}, SGBM valid on {100 * valid.mean():.1f}% of pixels")
+    print(table(rows, ["photometric", "consistency", "photometric (all pixels)", "photometric / SGBM", "consistency / SGBM"]) + "\n", flush=True)
+    maps = {"left": left[0], **{label: candidates[label][0] for label in models}, "SGBM": classical[0]}
+    report = {"frames": len(pairs), "size": list(left.shape[1:3]), "sgbm_block": block, "sgbm_coverage": float(valid.mean()),
+              "rows": [{"method": n, **v} for n, v in rows]}
+    return report, maps
 
 
-def _picture(model_disparity: np.ndarray, sgbm_disparity: np.ndarray, path: Path) -> None:
-    """Model and SGBM disparity of one real frame side by side, one colour scale (black: no value)."""
+def picture(maps: dict, path: Path) -> None:
+    """The left frame, then each disparity map (one colour scale, black: no value), labelled, in a row."""
     from bidastereo.io import colorize_disparity
 
-    top = float(np.nanpercentile(sgbm_disparity, 99))
-    images = [colorize_disparity(np.nan_to_num(d, nan=0.0), max_disparity=top) for d in (model_disparity, sgbm_disparity)]
-    images[1][~np.isfinite(sgbm_disparity)] = 0
-    gap = np.full((images[0].shape[0], 8, 3), 255, np.uint8)
+    disparities = {k: v for k, v in maps.items() if k != "left"}
+    reference = disparities.get("ground truth", disparities.get("SGBM"))
+    top = float(np.nanpercentile(reference, 99.5))
+    tiles = [maps["left"]]
+    for disparity in disparities.values():
+        image = colorize_disparity(np.nan_to_num(disparity, nan=0.0), max_disparity=top)
+        image[~np.isfinite(disparity)] = 0
+        tiles.append(image)
+    labelled = []
+    for label, tile in zip(["left frame", *disparities], tiles):
+        tile = np.ascontiguousarray(tile)
+        cv2.putText(tile, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(tile, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        labelled.append(tile)
+    gap = np.full((tiles[0].shape[0], 6, 3), 255, np.uint8)
+    row = np.concatenate([part for tile in labelled for part in (tile, gap)][:-1], axis=1)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate([images[0], gap, images[1]], axis=1), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(path), cv2.cvtColor(row, cv2.COLOR_RGB2BGR))
     print(f"picture written to {path}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default="bidastereo-compact")
-    parser.add_argument("--clips", type=int, default=20, help="test clips (0: none)")
-    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--compare", action="append", default=[], help="another checkpoint measured in the same run (repeatable)")
+    parser.add_argument("--clips", type=int, default=20, help="held-out clips of the training generator (0: none)")
+    parser.add_argument("--unseen-clips", type=int, default=10, help="ray-cast clips (0: none)")
+    parser.add_argument("--frames", type=int, default=20, help="frames per held-out and unseen clip")
     parser.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(256, 320), help="HxW")
+    parser.add_argument("--no-quick-start", action="store_true", help="skip the quick-start clip")
     parser.add_argument("--windows", type=lambda s: [int(v) for v in s.split(",")], default=[5, 10, 20])
-    parser.add_argument("--sweep-clips", type=int, default=4, help="validation clips of the settings sweep (0: none, use the model's)")
+    parser.add_argument("--sweep-clips", type=int, default=0, help="validation clips of a settings sweep (0: the checkpoints' recommended settings)")
     parser.add_argument("--real", type=Path, help="folder with left/ and right/ real frames (no ground truth)")
     parser.add_argument("--real-frames", type=int, help="only the first N real frames (default: all)")
     parser.add_argument("--real-disparities", type=int, default=64, help="SGBM's numDisparities on the real frames")
-    parser.add_argument("--picture", type=Path, help="write the real-frame comparison picture here")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/output"), help="folder for the pictures")
     parser.add_argument("--json", type=Path, help="write every number here")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--precisions", type=lambda s: s.split(","), default=["fp32"],
-                        help="run the model on the test set in each of these, e.g. fp32,bf16 (default fp32)")
+                        help="run the models on the ground-truth sets in each of these, e.g. fp32,bf16 (default fp32)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    model = StereoVideoModel.from_pretrained(args.checkpoint, device="cpu")
-    report = {"checkpoint": str(args.checkpoint), "recommended": model.recommended, "torch_threads": torch.get_num_threads(),
-              "date": time.strftime("%Y-%m-%d")}
-    settings = settings_sweep(model, args, report) if args.sweep_clips else {}
+    checkpoints = [args.checkpoint, *args.compare]
+    # A file is labelled by its stem (runs/compact-0.2.0.safetensors: "compact-0.2.0"), a name by itself.
+    models = {Path(c).stem if Path(c).suffix else str(c): StereoVideoModel.from_pretrained(c, device="cpu") for c in checkpoints}
+    report = {"checkpoints": checkpoints, "recommended": {k: m.recommended for k, m in models.items()},
+              "machine": describe_machine(), "date": time.strftime("%Y-%m-%d")}
+    settings, sweeps = {}, {}
+    for label, model in models.items():
+        if args.sweep_clips:
+            settings[label], sweeps[label] = settings_sweep(model, args)
+        else:
+            settings[label] = dict(model.recommended)
+    report["settings"] = settings
+    if sweeps:
+        report["sweeps"] = {"clips": args.sweep_clips, "seeds_from": SWEEP_SEED, "chosen_by": "lowest EPE + TEPE", "rows": sweeps}
+    if args.unseen_clips:
+        report["unseen"], maps = ground_truth_set("unseen (ray-cast)", unseen_clips(args.unseen_clips, args), models, settings, args.precisions)
+        report["unseen"]["seeds_from"] = UNSEEN_SEED
+        picture(maps, args.out / "unseen.png")
+    if not args.no_quick_start:
+        clips = [generate_clip(QUICK_START_SEED, QUICK_START)]
+        report["quick_start"], maps = ground_truth_set("quick-start clip", clips, models, settings, args.precisions)
+        picture(maps, args.out / "quick_start.png")
     if args.clips:
-        synthetic_part(model, settings, args, report)
+        report["held_out"], _ = ground_truth_set("held-out (training generator)", layered_clips(TEST_SEED, args.clips, args), models, settings, args.precisions)
+        report["held_out"]["seeds_from"] = TEST_SEED
     if args.real:
-        real_part(model, settings, args, report)
+        report["real"], maps = real_set(args.real, models, settings, args)
+        picture(maps, args.out / "real.png")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")

@@ -5,8 +5,8 @@ missing they are skipped with the reason, except when ``BIDASTEREO_REQUIRE_REFER
 (set by ``.ci/run``): then they fail, so CI can never pass without checking the numerics.
 
 ``BIDASTEREO_TYPECHECK=1`` (set by ``.ci/run``) checks every annotated function of the package
-at run time (jaxtyping shapes and dtypes, with beartype), by instrumenting ``bidastereo`` as it
-is imported: the hook goes in before any test module imports the package.
+at run time (jaxtyping shapes and dtypes, with beartype): ``bidastereo/__init__.py`` installs the
+hook when the variable is set, and conftest imports the package before any test module does.
 """
 
 from __future__ import annotations
@@ -18,14 +18,9 @@ from pathlib import Path
 import pytest
 
 TYPECHECK = os.environ.get("BIDASTEREO_TYPECHECK") == "1"
-if TYPECHECK:
-    if any(name == "bidastereo" or name.startswith("bidastereo.") for name in sys.modules):
-        raise pytest.UsageError("BIDASTEREO_TYPECHECK=1, but bidastereo was imported before tests/conftest.py")
-    from jaxtyping import install_import_hook
-
-    # PEP 484's numeric tower: an int is a valid float (fps=30), a float a valid complex.
-    install_import_hook("bidastereo", "beartype.beartype(conf=beartype.BeartypeConf(is_pep484_tower=True))")
-
+if TYPECHECK and any(name == "bidastereo" or name.startswith("bidastereo.") for name in sys.modules):
+    raise pytest.UsageError("BIDASTEREO_TYPECHECK=1, but bidastereo was imported before tests/conftest.py")
+import bidastereo  # noqa: E402,F401  (the package installs the checker itself when the variable is set)
 import torch  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 

@@ -14,7 +14,7 @@ import pytest
 from bidastereo import cli
 from bidastereo.evaluation import FRAME_METRIC_COLUMNS
 from bidastereo.io import VideoWriter, write_npy_disparity
-from bidastereo.metrics import aggregate_metrics, flow_consistency_from_frames, photometric_error
+from bidastereo.metrics import flow_consistency_from_frames, photometric_error
 
 FRAMES, HEIGHT, WIDTH, DISPARITY, SPEED = 3, 40, 48, 4, 2
 
@@ -106,6 +106,7 @@ def test_scores_of_one_sequence_equal_the_library_functions(tmp_path: Path, caps
 
 def test_sequence_subfolders_get_a_row_each_and_a_frame_weighted_total(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     counts = {"seq2": 3, "seq10": 2}  # natural order: seq2 first
+    expected = {}  # each sequence's scores from the library functions on its own frames
     for seed, (name, frames) in enumerate(counts.items()):
         left, right = stereo_clip(frames, seed)
         for view, images in (("left", left), ("right", right)):
@@ -113,14 +114,26 @@ def test_sequence_subfolders_get_a_row_each_and_a_frame_weighted_total(tmp_path:
             for index, image in enumerate(images):
                 cv2.imwrite(str(tmp_path / view / name / f"{index:04d}.png"), image[..., ::-1])
         names = [f"{index:04d}" for index in range(frames)]
-        write_predictions(tmp_path / "pred" / name, noisy_disparity(0.5 * (seed + 1), frames, seed), names)
+        disparity = noisy_disparity(0.5 * (seed + 1), frames, seed)
+        write_predictions(tmp_path / "pred" / name, disparity, names)
+        consistency = flow_consistency_from_frames(left, disparity)
+        photometric = photometric_error(left, right, disparity)
+        expected[name] = {
+            "flow_consistency_mean": consistency.mean,
+            "flow_consistency_used": 100 * consistency.used_fraction,
+            "photometric_mean": photometric.mean,
+            "photometric_used": 100 * photometric.used_fraction,
+        }
     arguments = ["--pred", tmp_path / "pred", "--left", tmp_path / "left", "--right", tmp_path / "right"]
     assert evaluate(*arguments, "--json", tmp_path / "scores.json") == 0
     assert [line.split()[0] for line in capsys.readouterr().out.splitlines()[1:4]] == ["seq2", "seq10", "all"]
     report = json.loads((tmp_path / "scores.json").read_text())
     assert [(entry["name"], entry["frames"]) for entry in report["sequences"]] == list(counts.items())
-    expected = aggregate_metrics([entry["metrics"] for entry in report["sequences"]], weights=list(counts.values()))
-    assert report["aggregate"] == {"frames": 5, "metrics": pytest.approx(expected, rel=1e-12)}
+    for entry in report["sequences"]:
+        assert entry["metrics"] == pytest.approx(expected[entry["name"]], rel=1e-9), entry["name"]
+    # The total weighs each sequence by its frames (the authors' dataset numbers), computed here by hand.
+    total = {key: (3 * expected["seq2"][key] + 2 * expected["seq10"][key]) / 5 for key in expected["seq2"]}
+    assert report["aggregate"] == {"frames": 5, "metrics": pytest.approx(total, rel=1e-9)}
 
 
 def test_a_one_frame_sequence_has_no_consistency(tmp_path: Path):

@@ -72,3 +72,78 @@ def test_train_bad_options_fail_before_any_step(tmp_path, capsys, extra, message
     assert cli.main(["train", str(tmp_path / "run"), "--steps", "2", "--no-progress", *extra]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+# A `bidastereo train` process that SIGKILLs itself when it is about to run step KILL_AT + 1:
+# step KILL_AT is logged, the last checkpoint (and best.pt) is that of step KILL_AT - 1.
+_KILLED_TRAIN = """
+import os, signal, sys
+from bidastereo import cli
+from bidastereo.training import Trainer
+
+original = Trainer.step
+
+
+def step(self):
+    if self.state.step == int(os.environ["KILL_AT"]):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return original(self)
+
+
+Trainer.step = step
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.slow
+def test_train_resumed_after_a_sigkill_between_checkpoints_equals_an_uninterrupted_run(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import torch
+
+    from bidastereo.training import BEST_NAME, CHECKPOINT_NAME, LOG_NAME
+
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(tiny_config().to_dict()))
+    options = [
+        "--config", str(config), "--steps", "6", "--frames", "2", "--size", "64x64", "--iters", "2",
+        "--precision", "fp32", "--validate-every", "2", "--checkpoint-every", "2", "--threads", "1", "--no-progress",
+    ]
+
+    def train(run, script=None, kill_at=None):
+        command = [sys.executable, "-c", script] if script else [sys.executable, "-m", "bidastereo"]
+        environment = {**os.environ, "KILL_AT": str(kill_at)}
+        return subprocess.run([*command, "train", str(run), *options], capture_output=True, text=True, env=environment)
+
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    assert train(whole).returncode == 0
+    killed = train(split, _KILLED_TRAIN, kill_at=3)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    log = [json.loads(line) for line in (split / LOG_NAME).read_text().splitlines()]
+    assert [record["step"] for record in log] == [1, 2, 3]  # step 3 was logged, never checkpointed
+    assert torch.load(split / CHECKPOINT_NAME, weights_only=False)["step"] == 2
+
+    resumed = train(split)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming" in resumed.stderr and "at step 2 of 6" in resumed.stderr
+    # The log holds every step once (step 3 of the killed session was dropped and redone), and
+    # every record but the wall-clock time equals the uninterrupted run's.
+    records = {name: [json.loads(line) for line in (run / LOG_NAME).read_text().splitlines()] for name, run in
+               (("whole", whole), ("split", split))}
+    assert [record["step"] for record in records["split"]] == [1, 2, 3, 4, 5, 6]
+    for expected, actual in zip(records["whole"], records["split"], strict=True):
+        expected.pop("seconds"), actual.pop("seconds")
+        assert actual == expected
+    # Bit for bit: the final weights, optimiser state and the best validation weights.
+    expected, actual = (torch.load(run / CHECKPOINT_NAME, weights_only=False) for run in (whole, split))
+    assert actual["step"] == expected["step"] == 6
+    assert actual["best_validation_epe"] == expected["best_validation_epe"]
+    assert all(torch.equal(expected["network"][k], actual["network"][k]) for k in expected["network"])
+    for index, state in expected["optimizer"]["state"].items():
+        assert all(torch.equal(value, actual["optimizer"]["state"][index][name]) for name, value in state.items())
+    expected_best, actual_best = (torch.load(run / BEST_NAME, weights_only=True) for run in (whole, split))
+    assert expected_best.keys() == actual_best.keys()
+    assert all(torch.equal(expected_best[k], actual_best[k]) for k in expected_best)

@@ -18,9 +18,10 @@ from bidastereo.metrics import sequence_metrics
 from bidastereo.synthetic import SceneOptions, generate_clip
 from bidastereo.training import TEST_SEED
 
-#: Mean EPE (px) over the two clips when the checkpoint was exported, and the bound tested.
-MEASURED_EPE = 4.66
-EPE_BOUND = 5.6
+#: EPE (px) of each regression clip with the shipped file, measured on an Intel Xeon Skylake on
+#: 2026-12-15 (the run is deterministic on a CPU), and the bound tested, 7% above.
+MEASURED_EPE = {TEST_SEED + 1000: 6.345, TEST_SEED + 1001: 2.965}
+EPE_BOUND = {seed: round(1.07 * epe, 2) for seed, epe in MEASURED_EPE.items()}
 
 
 @pytest.fixture(scope="module")
@@ -45,13 +46,11 @@ def test_the_compact_model_is_packaged_and_loads_without_network(monkeypatch):
 
 def test_the_compact_model_keeps_its_accuracy_on_held_out_clips(compact):
     options = SceneOptions(height=128, width=160, frames=8)
-    errors = []
-    for seed in (TEST_SEED + 1000, TEST_SEED + 1001):
+    for seed, bound in EPE_BOUND.items():
         clip = generate_clip(seed, options)
         disparity = compact.predict(clip.left, clip.right).disparity
-        errors.append(sequence_metrics(disparity, clip.disparity, strict=True)["epe_mean"])
-    mean = sum(errors) / len(errors)
-    assert mean < EPE_BOUND, f"EPE {mean:.3f} px on the regression clips, measured {MEASURED_EPE} at export"
+        epe = sequence_metrics(disparity, clip.disparity, strict=True)["epe_mean"]
+        assert epe < bound, f"EPE {epe:.3f} px on regression clip {seed}, measured {MEASURED_EPE[seed]}"
 
 
 def test_bf16_keeps_the_compact_models_accuracy_within_two_percent(compact):

@@ -38,6 +38,12 @@ def test_the_library_and_its_cli_do_not_import_ray():
     assert result.returncode == 0, result.stderr
 
 
+NOT_INSTALLED = (
+    'bidastereo.distributed runs on Ray, which is not installed: pip install ".[ray]" in a checkout of bidastereo '
+    "(the ray extra)"
+)
+
+
 def test_running_without_ray_is_one_clear_error(tmp_path: Path):
     manifest = tmp_path / "jobs.csv"
     manifest.write_text("left,right,out\nsbs.mp4,,out\n")
@@ -46,25 +52,23 @@ def test_running_without_ray_is_one_clear_error(tmp_path: Path):
         f"raise SystemExit(cli.main(['predict-many', {str(manifest)!r}, '--checkpoint', 'bidastereo-compact']))\n"
     )
     assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == [
-        'bidastereo: error: bidastereo.distributed runs on Ray, which is not installed: pip install "bidastereo[ray]"'
-    ]
+    assert result.stderr.strip().splitlines() == [f"bidastereo: error: {NOT_INSTALLED}"]
     api = run_python(
-        WITHOUT_RAY + "from bidastereo.distributed import Job, predict_many\n"
-        "predict_many([Job('l', 'r', 'o')], 'bidastereo-compact')\n"
+        WITHOUT_RAY + "from pathlib import Path\nfrom bidastereo.distributed import Job, predict_many\n"
+        "predict_many([Job(Path('l'), Path('r'), Path('o'))], 'bidastereo-compact')\n"
     )
-    assert 'RayNotInstalledError: bidastereo.distributed runs on Ray, which is not installed: pip install "bidastereo[ray]"' in api.stderr
+    assert f"RayNotInstalledError: {NOT_INSTALLED}" in api.stderr
 
 
 def test_options_are_checked_before_any_cluster_starts():
-    with pytest.raises(InputError, match="--depth and --ply need --focal"):
+    with pytest.raises(InputError, match="depth and point clouds need focal"):
         from bidastereo.distributed import predict_many
 
         predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", depth=True)
-    with pytest.raises(InputError, match="argument --iters: expected an even integer >= 2, got '3'"):
+    with pytest.raises(InputError, match="iters must be an even integer >= 2, got 3"):
         predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", iters=3)
-    with pytest.raises(InputError, match="unrecognized arguments: --colour blue"):
-        predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", colour="blue")
+    with pytest.raises(InputError, match="unknown disparity format 'tiff'"):
+        predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", formats="npy,tiff")
     with pytest.raises(InputError, match="one viz.mp4 cannot be written"):
         predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", viz=["mp4"], segment_frames=10)
     with pytest.raises(InputError, match="--viz png needs --viz-max"):
@@ -177,7 +181,7 @@ def test_segments_equal_the_unsplit_carry_free_run_bit_for_bit(name: str, window
 
 
 def test_a_segment_whose_input_is_shorter_or_longer_than_planned_is_refused(tmp_path: Path):
-    from bidastereo.distributed import _segment_pairs
+    from bidastereo.jobs import _pairs_of as _segment_pairs
 
     left, right = tmp_path / "left", tmp_path / "right"
     left.mkdir()
@@ -196,14 +200,13 @@ def test_a_segment_whose_input_is_shorter_or_longer_than_planned_is_refused(tmp_
 
 def test_predict_json_records_segments_only_where_they_change_the_values():
     """Segments restart a carried motion state; with carry_state off they change nothing."""
-    arguments = cli.build_parser().parse_args(
-        ["predict-many", "jobs.csv", "--checkpoint", "bidastereo-compact", "--segment-frames", "500"]
+    from bidastereo.distributed import _extra_settings
+    from bidastereo.jobs import NetworkSettings, PredictionJob
+
+    job = PredictionJob(Path("left"), Path("right"), Path("out"), "bidastereo-compact")
+    assert _extra_settings(job, 500) == {}  # bidastereo-compact recommends carry_state=False
+    carried = PredictionJob(
+        Path("left"), Path("right"), Path("out"), "bidastereo-compact", network=NetworkSettings(carry_state=True)
     )
-    arguments.left, arguments.right = "left", "right"
-    options = cli.output_options(arguments)
-    _, network = cli.network_settings(arguments, cli.checkpoint_metadata("bidastereo-compact"))
-    assert "segment_frames" not in cli.run_settings(arguments, options, "bidastereo-compact", network)
-    carried = {**network, "carry_state": True}
-    assert cli.run_settings(arguments, options, "bidastereo-compact", carried)["segment_frames"] == 500
-    arguments.segment_frames = None
-    assert "segment_frames" not in cli.run_settings(arguments, options, "bidastereo-compact", carried)
+    assert _extra_settings(carried, 500) == {"segment_frames": 500}
+    assert _extra_settings(carried, None) == {}

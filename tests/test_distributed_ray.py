@@ -275,3 +275,24 @@ def test_rerunning_does_only_what_is_missing(ray_cluster: object, checkpoint: Pa
     assert again[1].segments == 1 and 0 < again[1].frames < 30  # the one segment that misses a file
     for job in (short, long):
         assert {path: (job.out / path).read_bytes() for path in visible_files(job.out)} == before[job]
+
+
+def test_predict_and_predict_many_with_the_same_threads_write_equal_files(
+    ray_cluster: object, checkpoint: Path, tmp_path: Path
+):
+    """A worker holds one CPU (its default: 1 thread); with --threads both run on 2 threads."""
+    import subprocess
+    import sys
+
+    job = folder_job(tmp_path / "clip", frames=9, seed=5)
+    manifest = tmp_path / "jobs.csv"
+    manifest.write_text(f"left,right,out\n{job.left},{job.right},{job.out}\n")
+    command = ["--checkpoint", str(checkpoint), *CLI_SETTINGS, "--threads", "2", "--format", "npy,pfm"]
+    assert cli.main(["predict-many", str(manifest), *command]) == 0
+    alone = tmp_path / "alone"
+    result = subprocess.run(
+        [sys.executable, "-m", "bidastereo", "predict", str(job.left), str(job.right), "--out", str(alone), *command],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert_same_outputs(job.out, alone)

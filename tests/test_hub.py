@@ -125,7 +125,7 @@ def test_registry_metadata() -> None:
         assert entry.url.rsplit("/", 1)[1] == entry.filename
         assert entry.filename.endswith(".pth")
         assert entry.description
-        assert entry.sha256 is None
+        assert entry.sha256 is None  # the authors publish none: the first download's digest is recorded instead
         assert entry.num_parameters == 12_165_345
     assert "SceneFlow" in PRETRAINED["bidastereo-sf"].description
     assert "Dynamic Replica" in PRETRAINED["bidastereo-sf-dr"].description
@@ -157,6 +157,57 @@ def test_download_lands_in_cache_and_second_call_makes_no_request(
     assert not list(path.parent.glob("*.part"))
 
     assert download_checkpoint(NAME, timeout=TIMEOUT) == path
+    assert len(server.state.requests) == 1
+
+
+def _record(path: Path) -> Path:
+    return path.with_name(path.name + ".sha256")
+
+
+DIGEST = hashlib.sha256(PAYLOAD).hexdigest()
+
+
+def test_first_download_records_its_sha256_in_sha256sum_format(server: Server, tmp_path: Path) -> None:
+    path = download_checkpoint(NAME, timeout=TIMEOUT)
+    assert _record(path).read_text() == f"{DIGEST}  {FILENAME}\n"
+    assert sorted(p.name for p in path.parent.iterdir()) == [FILENAME, FILENAME + ".sha256"]
+
+
+def test_a_cached_file_that_changed_since_its_download_is_downloaded_again(server: Server, tmp_path: Path) -> None:
+    path = download_checkpoint(NAME, timeout=TIMEOUT)
+    damaged = bytearray(PAYLOAD)
+    damaged[1000] ^= 1  # one bit: same size, and a validator that reads only the keys would not notice
+    path.write_bytes(bytes(damaged))
+    seen: list[Path] = []
+    assert download_checkpoint(NAME, validate=seen.append, timeout=TIMEOUT) == path
+    assert path.read_bytes() == PAYLOAD and len(server.state.requests) == 2
+    assert len(seen) == 1  # the damaged file failed on its digest, before validate; the download passed
+    assert _record(path).read_text() == f"{DIGEST}  {FILENAME}\n"
+
+
+def test_a_download_that_differs_from_the_recorded_sha256_is_refused(server: Server, tmp_path: Path) -> None:
+    path = download_checkpoint(NAME, timeout=TIMEOUT)
+    path.unlink()  # gone from the cache; meanwhile the published file changed
+    (server.state.root / FILENAME).write_bytes(b"another file " + PAYLOAD)
+    with pytest.raises(DownloadError) as info:
+        download_checkpoint(NAME, timeout=TIMEOUT)
+    message = str(info.value)
+    actual = hashlib.sha256(b"another file " + PAYLOAD).hexdigest()
+    assert f"has sha256 {actual}, expected {DIGEST} (recorded when it entered the cache, in {_record(path)})" in message
+    assert f"delete {_record(path)} to accept it" in message
+    _assert_nothing_left(path.parent)
+    _record(path).unlink()  # accepting the new file, as the message says
+    assert download_checkpoint(NAME, timeout=TIMEOUT).read_bytes() == b"another file " + PAYLOAD
+
+
+def test_a_file_placed_by_hand_is_recorded_at_first_use_and_checked_after(server: Server, tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / FILENAME).write_bytes(PAYLOAD)
+    path = download_checkpoint(NAME, timeout=TIMEOUT)
+    assert _record(path).read_text() == f"{DIGEST}  {FILENAME}\n" and server.state.requests == []
+    path.write_bytes(PAYLOAD[:-1])
+    assert download_checkpoint(NAME, timeout=TIMEOUT).read_bytes() == PAYLOAD  # it changed: fetched again
     assert len(server.state.requests) == 1
 
 

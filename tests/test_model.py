@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
 
 from model_helpers import tiny_config, tiny_model
 
-from bidastereo import InputError, ShapeError, StereoVideoModel
+from bidastereo import FlowBackendError, InputError, ShapeError, StereoVideoModel
 from bidastereo.network import RAFT, BiDAStereoNet
 
 
@@ -116,25 +118,33 @@ def test_bad_input_gets_one_clear_error(random_model, left, right, error, messag
 
 @pytest.mark.outside_annotations
 @pytest.mark.parametrize(
-    "options, message",
+    "options, error, message",
     [
-        ({"iters": 3}, "iters must be an even integer >= 2"),
-        ({"iters": 0}, "iters must be an even integer >= 2"),
-        ({"window": 0}, "window"),
-        ({"window": 5, "overlap": 5}, "overlap"),
-        ({"schedule": "fastest"}, "schedule"),
-        ({"schedule": "official", "window": 4, "carry_state": True}, "carry_state=True needs schedule='stream'"),
-        ({"carry_state": "yes"}, "carry_state must be True, False or None"),
-        ({"flow": "nope"}, "unknown flow backend 'nope'; registered backends: 'dis', 'raft'"),
-        ({"progress": 3}, "progress must be"),
+        ({"iters": 3}, InputError, "iters must be an even integer >= 2, got 3 (half of them run at 1/16 and 1/8)"),
+        ({"iters": 0}, InputError, "iters must be an even integer >= 2, got 0 (half of them run at 1/16 and 1/8)"),
+        ({"window": 0}, InputError, "window must be an integer >= 1, got 0"),
+        (
+            {"window": 5, "overlap": 5},
+            InputError,
+            "overlap must be in [0, 4] (0 <= overlap < window) for window 5, got 5",
+        ),
+        ({"schedule": "fastest"}, InputError, "unknown schedule 'fastest'; valid names: 'stream', 'official'"),
+        (
+            {"schedule": "official", "window": 4, "carry_state": True},
+            InputError,
+            "carry_state=True needs schedule='stream': the official schedule's windows are independent",
+        ),
+        ({"carry_state": "yes"}, InputError, "carry_state must be True, False or None, got 'yes'"),
+        ({"flow": "nope"}, FlowBackendError, "unknown flow backend 'nope'; registered backends: 'dis', 'raft'"),
+        ({"progress": 3}, InputError, "progress must be True, False, None or a callable, got int"),
     ],
 )
-def test_bad_settings_are_rejected_before_any_work(random_model, options, message):
+def test_bad_settings_are_rejected_before_any_work(random_model, options, error, message):
     def never_read():
         raise AssertionError("frames were read")
         yield
 
-    with pytest.raises(Exception, match=message):
+    with pytest.raises(error, match=f"^{re.escape(message)}$"):
         random_model.predict(never_read(), never_read(), **options)
 
 

@@ -71,8 +71,9 @@ def test_bilinear_sample_is_finite_on_one_pixel_sides():
 
 @settings(max_examples=40, deadline=None)
 @given(
-    height=st.integers(4, 12),
-    width=st.integers(10, 20),
+    # At least 4 interior rows and columns for every window and shift (1x9: 16 columns are border).
+    height=st.integers(8, 12),
+    width=st.integers(20, 26),
     channels=st.integers(2, 8),
     window=st.sampled_from([(1, 9), (3, 3)]),
     data=st.data(),
@@ -89,9 +90,9 @@ def test_local_correlation_peaks_at_the_shift(height, width, channels, window, d
     assert corr.shape == (1, win_h * win_w, height, width)
     expected_channel = (dy + win_h // 2) * win_w + (dx + win_w // 2)
     interior = corr[..., win_h // 2 + abs(dy) : height - win_h // 2 - abs(dy), win_w // 2 + abs(dx) : width - win_w // 2 - abs(dx)]
-    if interior.numel():
-        # For unit-variance noise the matching offset has mean |right|^2 >> other offsets on average
-        assert (interior.mean(dim=(0, 2, 3)).argmax().item()) == expected_channel
+    assert interior.shape[-2] >= 4 and interior.shape[-1] >= 4  # every example checks something
+    # For unit-variance noise the matching offset has mean |right|^2 >> other offsets on average
+    assert (interior.mean(dim=(0, 2, 3)).argmax().item()) == expected_channel
 
 
 def test_local_correlation_is_the_channel_mean_of_products():
@@ -105,8 +106,8 @@ def test_local_correlation_is_the_channel_mean_of_products():
 
 @settings(max_examples=40, deadline=None)
 @given(
-    height=st.integers(1, 6),
-    width=st.integers(1, 6),
+    height=st.integers(3, 6),  # at least one cell away from the border (sides <= 2 have none)
+    width=st.integers(3, 6),
     rate=st.sampled_from([2, 4, 8]),
     value=st.tuples(st.floats(-50, 50), st.floats(-50, 50)),
     seed=seeds,
@@ -116,7 +117,8 @@ def test_convex_upsampling_of_a_constant_field_is_that_constant_times_the_rate(h
     mask = 10 * random(seed, 1, 9 * rate * rate, height, width)
     up = convex_upsample(flow, mask, rate)
     assert up.shape == (1, 2, rate * height, rate * width)
-    interior = up[..., rate : -rate or None, rate : -rate or None]  # border cells average in zero padding
+    interior = up[..., rate:-rate, rate:-rate]  # border cells average in zero padding
+    assert interior.numel() > 0
     expected = (rate * flow[:, :, :1, :1]).expand_as(interior)
     torch.testing.assert_close(interior, expected, atol=1e-3, rtol=1e-5)
 

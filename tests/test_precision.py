@@ -58,7 +58,10 @@ def test_bf16_output_is_float32_close_to_fp32_and_reported():
     assert torch.isfinite(reduced.disparity).all()
     assert reduced.settings["precision"] == "bf16" and exact.settings["precision"] == "fp32"
     assert not torch.equal(reduced.disparity, exact.disparity)  # the option really changes the arithmetic
-    assert (reduced.disparity - exact.disparity).abs().max() < 0.05 * exact.disparity.abs().max() + 0.05
+    # Measured on an Intel Xeon Skylake (AVX-512, no AVX-512 BF16), torch 2.13.0: max 0.018 px,
+    # mean 0.0061 px (the disparity reaches 3.5 px); bounds about three times those.
+    error = (reduced.disparity - exact.disparity).abs()
+    assert error.max() < 0.05 and error.mean() < 0.02, (float(error.max()), float(error.mean()))
 
 
 @pytest.mark.golden
@@ -101,9 +104,12 @@ def test_raft_keeps_coordinates_and_its_volume_in_float32_under_autocast():
             reduced = RAFTFlow(raft).compute(frames, [0, 1])
     assert all(level.dtype == torch.float32 for level in pyramid.levels)
     assert encoded.features.dtype == torch.bfloat16
+    # Measured on an Intel Xeon Skylake (AVX-512, no AVX-512 BF16), torch 2.13.0: max 0.0015 px,
+    # mean 0.0006 px (flows up to 0.2 px); bounds about three times those.
     for a, b in zip(exact, reduced):
         assert b.dtype == torch.float32 and b.shape == a.shape and torch.isfinite(b).all()
-        assert (a - b).abs().max() < 0.05 * a.abs().max() + 0.05
+        error = (a - b).abs()
+        assert error.max() < 0.005 and error.mean() < 0.002, (float(error.max()), float(error.mean()))
 
 
 def test_convex_upsampling_takes_its_softmax_in_float32():

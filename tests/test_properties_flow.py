@@ -24,11 +24,13 @@ def raft_network():
 
 @st.composite
 def clips(draw: st.DrawFn, sides: st.SearchStrategy[int]) -> tuple[torch.Tensor, list[int]]:
-    """Float32 frames ``[T, 3, H, W]`` in [0, 255] and a list of requested pairs (any order, repeats)."""
-    frames, height, width = draw(st.integers(1, 4)), draw(sides), draw(sides)
+    """Float32 frames ``[T, 3, H, W]`` in [0, 255] and a non-empty list of requested pairs (any
+    order, repeats): every example checks a pair (no pairs: tests/flow/test_dis.py and
+    tests/flow/test_raft_flow.py)."""
+    frames, height, width = draw(st.integers(2, 4)), draw(sides), draw(sides)
     generator = torch.Generator().manual_seed(draw(st.integers(0, 2**31 - 1)))
     video = torch.rand(frames, 3, height, width, generator=generator) * 255
-    pairs = draw(st.lists(st.integers(0, frames - 2), max_size=4)) if frames > 1 else []
+    pairs = draw(st.lists(st.integers(0, frames - 2), min_size=1, max_size=4))
     return video, pairs
 
 

@@ -1,7 +1,12 @@
-"""Smoke test on the real stereo clip in ../shared/real-demo (used in place, never copied)."""
+"""Smoke test on the real stereo clip in ../shared/real-demo (used in place, never copied).
+
+Like the golden tests (conftest.py), it is skipped where the frames are missing, except when
+``BIDASTEREO_REQUIRE_REFERENCE=1`` (set by ``.ci/run``): then it fails.
+"""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -11,14 +16,22 @@ from bidastereo.io import open_stereo
 
 DEMO = Path(__file__).resolve().parents[2] / "shared" / "real-demo"
 
-pytestmark = pytest.mark.skipif(not (DEMO / "left").is_dir(), reason=f"real demo frames not found at {DEMO}")
+
+@pytest.fixture(scope="module")
+def demo() -> Path:
+    if not (DEMO / "left").is_dir():
+        message = f"real demo frames not found at {DEMO}"
+        if os.environ.get("BIDASTEREO_REQUIRE_REFERENCE") == "1":
+            pytest.fail(message + "; BIDASTEREO_REQUIRE_REFERENCE=1 makes this an error", pytrace=False)
+        pytest.skip(message)
+    return DEMO
 
 
 @pytest.mark.golden
 @pytest.mark.slow
-def test_real_frames_stream_end_to_end(reference_model):
+def test_real_frames_stream_end_to_end(demo, reference_model):
     """Ten 640x360 pairs read lazily, resized, streamed: finite, non-negative, one output each."""
-    frames = open_stereo(DEMO / "left", DEMO / "right", resize=(90, 160))
+    frames = open_stereo(demo / "left", demo / "right", resize=(90, 160))
     assert len(frames) == 10
     outputs = list(reference_model.stream(frames, iters=2, window=4, overlap=1, flow="dis"))
     assert [index for index, _ in outputs] == list(range(10))

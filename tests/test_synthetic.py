@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import cv2
 import numpy as np
 import pytest
@@ -9,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bidastereo.errors import InputError, OutputExistsError
-from bidastereo.synthetic import SceneOptions, generate_clip, save_clip
+from bidastereo.synthetic import QUICK_START, SceneOptions, generate_clip, save_clip
 
 EXACT = dict(photometric=False, noise=0.0)  # views differ only by geometry
 
@@ -33,6 +35,59 @@ def test_right_view_warped_by_ground_truth_recovers_left_view(seed):
         # What is left is the resampling of a textured image twice (texture -> view -> warp).
         assert error.mean() < 1.0
         assert shifted.mean() > 2 * error.mean() + 0.5
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_rich_and_shared_textures_keep_the_ground_truth_exact(seed):
+    options = SceneOptions(height=96, width=128, frames=2, rich_textures=True, shared_texture=0.5, **EXACT)
+    clip = generate_clip(seed, options)
+    for t in range(2):
+        visible = clip.visible[t]
+        error = np.abs(_warp_right_to_left(clip.right[t], clip.disparity[t]) - clip.left[t]).mean(-1)[visible]
+        shifted = np.abs(_warp_right_to_left(clip.right[t], clip.disparity[t] + 1.0) - clip.left[t]).mean(-1)[visible]
+        assert error.mean() < 1.0
+        assert shifted.mean() > 2 * error.mean() + 0.5
+
+
+def test_rich_textures_have_edges_inside_surfaces():
+    # More colour edges than depth edges: texture edges inside one surface (the point of them).
+    def edge_ratio(options):
+        ratios = []
+        for seed in range(4):
+            clip = generate_clip(seed, options)
+            grey = clip.left[0].astype(np.float32).mean(-1)
+            colour_edges = np.hypot(*np.gradient(grey)) > 20
+            depth_edges = np.hypot(*np.gradient(clip.disparity[0])) > 0.5
+            ratios.append((colour_edges & ~depth_edges).mean())
+        return np.mean(ratios)
+
+    base = dict(height=96, width=128, frames=1, textureless=0.0, **EXACT)
+    assert edge_ratio(SceneOptions(**base, rich_textures=True)) > 0.0
+    assert edge_ratio(SceneOptions(**base, rich_textures=True)) > 0.5 * edge_ratio(SceneOptions(**base))
+
+
+def test_shared_texture_gives_depth_edges_without_colour_edges():
+    # With every object wearing the background's texture, colours across depth edges differ less.
+    def contrast_at_depth_edges(share):
+        contrasts = []
+        for seed in range(6):
+            clip = generate_clip(seed, SceneOptions(height=96, width=128, frames=1, shared_texture=share, textureless=0.0, **EXACT))
+            left, disparity = clip.left[0].astype(np.float32), clip.disparity[0]
+            edge = np.abs(np.diff(disparity, axis=1)) > 1.0
+            contrasts.append(np.abs(np.diff(left, axis=1)).mean(-1)[edge].mean())
+        return np.mean(contrasts)
+
+    assert contrast_at_depth_edges(1.0) < contrast_at_depth_edges(0.0)
+
+
+def test_quick_start_clip_is_the_one_0_2_0_wrote():
+    # The README's quick start (bidastereo synth's defaults) is a fixed benchmark case: its scene
+    # must not change when the generator gains options. The disparity is pure numpy arithmetic,
+    # so its bytes are stable; the left view's colours go through OpenCV and are not pinned here.
+    assert SceneOptions(height=256, width=320, frames=20) == QUICK_START
+    clip = generate_clip(0, QUICK_START)
+    digest = hashlib.sha256(clip.disparity.tobytes()).hexdigest()
+    assert digest == "12779c4d76a7544621d99a0808201748e750966d89344e1274d1c549b577a889"
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -105,6 +160,7 @@ def test_photometric_differences_and_noise_change_the_views():
         (dict(disparity_range=(5.0, 2.0)), "disparity_range"),
         (dict(max_slant=0.7), "max_slant"),
         (dict(objects=(3, 1)), "objects"),
+        (dict(shared_texture=1.5), "shared_texture"),
     ],
 )
 def test_bad_options_are_one_clear_error(options, message):

@@ -51,21 +51,31 @@ def test_sequence_loss_ignores_unsupervised_pixels():
 
 
 class _FixedData:
-    """The same clip every step: a tiny network must be able to fit it."""
+    """The same clip every step: a tiny network must be able to fit it. Seed 3 has varied
+    disparity (1.9 to 11.5 px): the best constant disparity is 3.3 px off on average."""
 
     def __init__(self, recipe: Recipe) -> None:
         options = SceneOptions(height=recipe.height, width=recipe.width, frames=recipe.clip_frames, disparity_range=(2.0, 10.0))
-        self.fixed = clips_to_batch([generate_clip(11, options)], recipe.max_disparity)
+        self.fixed = clips_to_batch([generate_clip(3, options)], recipe.max_disparity)
 
     def batch(self, step: int):
         return self.fixed
 
 
-def test_a_few_dozen_steps_lower_the_loss(tiny_recipe, tmp_path):
+def test_a_few_dozen_steps_lower_the_loss_and_beat_a_constant_disparity(tiny_recipe, tmp_path):
+    """Learning per-pixel disparity, not an offset: a network that can only learn a constant
+    (the best one for an L1 error is the median) does not pass. Measured: EPE 7.7 px at the first
+    step, 1.6 px over the last five, against 3.3 px of the median."""
     recipe = Recipe(**{**tiny_recipe.__dict__, "steps": 40, "learning_rate": 2e-3, "validate_every": 1000})
-    trainer = Trainer(recipe, tmp_path / "run", data=_FixedData(recipe))
-    losses = [trainer.step()["loss"] for _ in range(40)]
+    data = _FixedData(recipe)
+    supervised = data.fixed.disparity[data.fixed.valid]
+    constant_epe = float((supervised - supervised.median()).abs().mean())
+    assert constant_epe > 3.0  # the clip's disparity is varied, so an offset cannot pass
+    trainer = Trainer(recipe, tmp_path / "run", data=data)
+    records = [trainer.step() for _ in range(40)]
+    losses, errors = [r["loss"] for r in records], [r["epe"] for r in records]
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
+    assert np.mean(errors[-5:]) < 0.75 * constant_epe, (np.mean(errors[-5:]), constant_epe)
 
 
 def test_resumed_run_equals_uninterrupted_run(tiny_recipe, tmp_path):
@@ -120,9 +130,14 @@ def test_bf16_autocast_trains_on_cpu(tiny_recipe, tmp_path):
     # Windows of 5 frames: oneDNN's bf16 backward of the temporal 5-tap convolutions gives NaN
     # weight gradients on shorter windows (the step is then skipped, see the next test).
     recipe = Recipe(**{**tiny_recipe.__dict__, "precision": "bf16", "frames": 5})
-    record = Trainer(recipe, tmp_path).step()
+    trainer = Trainer(recipe, tmp_path)
+    before = {k: v.clone() for k, v in trainer.state.network.state_dict().items()}
+    record = trainer.step()
     assert np.isfinite(record["loss"]) and "skipped" not in record
-    assert all(p.dtype == torch.float32 for p in Trainer(recipe, tmp_path / "b").state.network.parameters())
+    # The network that trained keeps float32 weights (autocast computes in bf16, the update is float32).
+    parameters = dict(trainer.state.network.named_parameters())
+    assert all(p.dtype == torch.float32 for p in parameters.values())
+    assert any(not torch.equal(before[k], p) for k, p in parameters.items())  # the step did update them
 
 
 def test_fp16_on_cpu_is_refused_before_any_step(tiny_recipe, tmp_path):
@@ -189,8 +204,13 @@ def test_folder_data_trains_on_the_users_sequences(tiny_recipe, tmp_path):
     recipe = Recipe(**{**tiny_recipe.__dict__, "data": str(tmp_path / "data")})
     trainer = Trainer(recipe, tmp_path / "run")
     batch = trainer.data.batch(0)
-    assert batch.left.shape == (1, 3, 3, 64, 64)
-    assert torch.equal(batch.disparity[0], torch.from_numpy(clip.disparity[:3])) or batch.disparity.shape == (1, 3, 64, 64)
+    assert batch.left.shape == (1, 3, 3, 64, 64) and batch.disparity.shape == (1, 3, 64, 64)
+    # The 64x64 sequence has 4 frames: a 3-frame clip starts at frame 0 or 1; it is the user's data.
+    starts = [t for t in range(2) if torch.equal(batch.disparity[0], torch.from_numpy(clip.disparity[t : t + 3]))]
+    assert len(starts) == 1
+    start = starts[0]
+    assert torch.equal(batch.left[0], torch.from_numpy(clip.left[start : start + 3]).permute(0, 3, 1, 2).float())
+    assert torch.equal(batch.right[0], torch.from_numpy(clip.right[start : start + 3]).permute(0, 3, 1, 2).float())
     assert np.isfinite(trainer.step()["loss"])
 
 

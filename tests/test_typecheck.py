@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import json
 import os
 import pkgutil
+import subprocess
+import sys
 from pathlib import Path
 
 import jaxtyping
@@ -73,11 +76,22 @@ def test_every_function_of_the_package_is_instrumented():
     assert missing == []
 
 
-@pytest.mark.skipif(TYPECHECK, reason="BIDASTEREO_TYPECHECK=1 instruments the package")
 def test_nothing_is_instrumented_by_default():
-    functions = package_functions()
-    assert len(functions) > 200
-    assert [name for name, function in functions if is_instrumented(function)] == []
+    """Users pay nothing: a fresh process that imports the package without the variable finds no
+    function instrumented. A subprocess, so that it runs under .ci/run too, which sets the variable
+    (and so instruments the package) for the whole suite."""
+    environment = {name: value for name, value in os.environ.items() if name != "BIDASTEREO_TYPECHECK"}
+    script = (
+        "import json, test_typecheck as t; functions = t.package_functions(); "
+        "print(json.dumps([len(functions), [name for name, f in functions if t.is_instrumented(f)]]))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", script], cwd=Path(__file__).parent, env=environment, capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stderr
+    count, instrumented = json.loads(result.stdout.strip().splitlines()[-1])
+    assert count > 200
+    assert instrumented == []
 
 
 @checker_on
@@ -127,3 +141,37 @@ def test_left_and_right_videos_share_their_frame_size():
     message = full_message(caught.value)
     assert "StereoVideoModel.predict" in message and "parameter 'right'" in message
     assert "width=8" in message
+
+
+def run_fresh(code: str, typecheck: bool, hide_beartype: bool = False) -> subprocess.CompletedProcess[str]:
+    """``code`` in a fresh Python process, with or without ``BIDASTEREO_TYPECHECK=1`` (no conftest)."""
+    environment = {name: value for name, value in os.environ.items() if name != "BIDASTEREO_TYPECHECK"}
+    if typecheck:
+        environment["BIDASTEREO_TYPECHECK"] = "1"
+    prelude = "import sys; sys.modules['beartype'] = None\n" if hide_beartype else ""
+    return subprocess.run(
+        [sys.executable, "-c", prelude + code], env=environment, capture_output=True, text=True, timeout=300
+    )
+
+
+THREE_CHANNEL_FLOW = (
+    "import torch\nfrom bidastereo.ops import resize_flow\n"
+    "print(tuple(resize_flow(torch.zeros(1, 3, 8, 8), (16, 16), 2.0).shape))\n"
+)
+
+
+def test_the_package_checks_its_annotations_in_a_users_process_when_asked():
+    """The package installs the checker itself: no test harness in the user's process."""
+    checked = run_fresh(THREE_CHANNEL_FLOW, typecheck=True)
+    assert checked.returncode != 0
+    assert "TypeCheckError" in checked.stderr and "bidastereo.ops.resize_flow" in checked.stderr
+    assert "parameter 'flow'" in checked.stderr
+    unchecked = run_fresh(THREE_CHANNEL_FLOW, typecheck=False)
+    assert unchecked.returncode == 0, unchecked.stderr
+    assert unchecked.stdout.strip() == "(1, 3, 16, 16)"  # accepted without the variable
+
+
+def test_asking_for_the_checker_without_beartype_is_one_clear_error():
+    result = run_fresh("import bidastereo\n", typecheck=True, hide_beartype=True)
+    assert result.returncode != 0
+    assert 'pip install "bidastereo[typecheck]"' in result.stderr.strip().splitlines()[-1]

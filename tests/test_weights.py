@@ -517,14 +517,14 @@ def test_convert_into_a_missing_folder_is_a_library_error(tmp_path: Path, refere
         convert_checkpoint(reference_pth, tmp_path / "missing" / "out.safetensors")
 
 
-def test_converted_file_is_always_readable(tmp_path: Path, reference_pth: Path) -> None:
+def test_converting_to_another_format_is_refused_before_the_source_is_read(tmp_path: Path) -> None:
+    """The output is always .safetensors (readable without pickle); another name is refused
+    first, before the (slow) read: the source here does not even exist."""
     destination = tmp_path / "out.pth"
-    try:
-        convert_checkpoint(reference_pth, destination)
-    except BiDAStereoError:
-        assert not destination.exists()  # refusing a non-.safetensors name is fine too
-    else:
-        read_checkpoint(destination)
+    message = f"cannot convert to {str(destination)!r}: the output must end in .safetensors"
+    with pytest.raises(CheckpointError, match=f"^{re.escape(message)}$"):
+        convert_checkpoint(tmp_path / "never-read.pth", destination)
+    assert not destination.exists()
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])

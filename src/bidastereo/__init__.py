@@ -4,8 +4,28 @@ Start with :class:`StereoVideoModel`::
 
     model = bidastereo.StereoVideoModel.from_pretrained("bidastereo-sf-dr")
     disparity = model.predict(left_frames, right_frames).disparity   # [T, H, W] float32
+
+``BIDASTEREO_TYPECHECK=1`` in the environment checks every annotated function of the package at
+run time, shapes and dtypes included (jaxtyping's import hook with beartype, installed here
+before any module of the package is imported; ``pip install "bidastereo[typecheck]"``).
 """
 
+import os as _os
+
+if _os.environ.get("BIDASTEREO_TYPECHECK") == "1":
+    try:
+        import beartype as _beartype  # noqa: F401
+    except ImportError:
+        raise ImportError(
+            "BIDASTEREO_TYPECHECK=1 checks the annotations of bidastereo with beartype, which is not installed: "
+            'pip install "bidastereo[typecheck]" (or unset BIDASTEREO_TYPECHECK)'
+        ) from None
+    from jaxtyping import install_import_hook as _install_import_hook
+
+    # PEP 484's numeric tower: an int is a valid float (fps=30), a float a valid complex.
+    _install_import_hook("bidastereo", "beartype.beartype(conf=beartype.BeartypeConf(is_pep484_tower=True))")
+
+from ._version import __version__
 from .config import BiDAStereoConfig, EncoderConfig, RAFTConfig, StereoConfig
 from .errors import (
     BiDAStereoError,
@@ -21,7 +41,6 @@ from .flow import DISFlow, FlowBackend, RAFTFlow, register_flow_backend, registe
 from .hub import PRETRAINED, list_pretrained
 from .model import DisparityResult, StereoVideoModel
 
-__version__ = "0.2.0"
 
 __all__ = [
     "PRETRAINED",

@@ -4,7 +4,11 @@
   video), streamed frame by frame into files, with optional depth, previews and point clouds;
 * ``predict-many``: ``predict`` for every job of a manifest, on a Ray cluster;
 * ``convert-weights``: check a checkpoint and save it as ``.safetensors``;
-* ``evaluate``: the paper's metrics of predicted disparity files against ground truth.
+* ``evaluate``: the paper's metrics of predicted disparity files against ground truth, or the
+  no-ground-truth scores (flow consistency, photometric error) on the stereo frames;
+* ``demo``: the quick-start synthetic clip, predicted with ``bidastereo-compact``, scored and pictured (offline);
+* ``synth``: a procedural stereo clip with exact ground truth;
+* ``train``: train or fine-tune the stereo network in a run folder (resumable).
 
 Every option and input is checked before the model is built, and a bad one ends the command
 with one line ``bidastereo: error: <message>`` on stderr and exit status 2 (no traceback);
@@ -20,19 +24,14 @@ import math
 import re
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from contextlib import closing
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import get_args
 
-import numpy as np
 import torch
-from torch import Tensor
-from tqdm import tqdm
 
 from . import __version__
-from .errors import BiDAStereoError, CheckpointError, InputError
+from .errors import BiDAStereoError, InputError
 from .evaluation import (
     FORMAT_SUFFIXES,
     FRAME_METRIC_COLUMNS,
@@ -44,19 +43,18 @@ from .evaluation import (
     score_sequence,
 )
 from .flow import registered_flow_backends
-from .hub import PRETRAINED, list_pretrained, packaged_checkpoint
-from .io import AtomicFile, StereoFrameFolders, StereoReader, open_stereo
+from .hub import list_pretrained
+from .io import AtomicFile
 from .io.atomic import check_output_path
-from .io.frames import StereoPair
 from .io.ground_truth import DisparityFormat
-from .io.images import FrameSize, resize_frame
+from .io.images import FrameSize
+from .jobs import NetworkSettings, OutputOptions, PredictionJob, prepare_prediction, run_prediction
 from .metrics import DEFAULT_MAX_FB_ERROR, DEFAULT_RELATIVE_FB_ERROR, aggregate_metrics
-from .model import StereoVideoModel, resolve_device, resolve_settings
-from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, ExistingPolicy, OutputOptions, PredictionWriter
-from .precision import PRECISIONS, check_precision
-from .schedule import Schedule, make_schedule
+from .model import resolve_device
+from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS
+from .precision import PRECISIONS
 from .training import RECIPES
-from .weights import TrainedMetadata, convert_checkpoint, read_trained_metadata
+from .weights import convert_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -115,132 +113,70 @@ def even_iterations(text: str) -> int:
 # --------------------------------------------------------------------------------- predict
 def predict(arguments: argparse.Namespace) -> int:
     """``bidastereo predict``: write the disparity (and more) of every frame of a stereo video."""
-    prepared = prepare_prediction(arguments)
-    if arguments.resume and prepared.names is not None and prepared.writer.is_complete(prepared.names):
+    prepared = prepare_prediction(prediction_job(arguments, arguments.left, arguments.right, arguments.out))
+    logger.info(
+        "input: %d x %d (HxW), %s frames", *prepared.input_size, prepared.total or "unknown number of"
+    )
+    report = run_prediction(prepared, progress=True)
+    if report.complete:
         print(f"every output exists already in '{arguments.out}'; nothing to do")
         return 0
-    reader = prepared.reader
-    logger.info("input: %d x %d (HxW), %s frames", *prepared.input_size, reader.frame_count or "unknown number of")
-
-    model = load_model(prepared)
-    start = time.perf_counter()
-    with tqdm(total=reader.frame_count, unit="frame", desc="disparity", disable=None) as bar:
-        count = write_predictions(prepared, model, progress=bar.update)
-    check_point_cloud_frames(prepared.options.ply_frames, count)
-    elapsed = max(time.perf_counter() - start, 1e-9)
+    elapsed = max(report.seconds, 1e-9)
+    computed = (
+        f"; the network ran on {report.frames_computed} frames from frame {report.start}"
+        if report.start or report.frames_computed != report.frames_written
+        else ""
+    )
     print(
-        f"{count} frames in {elapsed:.1f} s ({count / elapsed:.2f} frames/s): wrote {prepared.writer.files_written} "
-        f"files, kept {prepared.writer.files_kept} existing, in '{arguments.out}'"
+        f"{report.frames_written} frames in {elapsed:.1f} s ({report.frames_written / elapsed:.2f} frames/s{computed}): "
+        f"wrote {report.files_written} files, kept {report.files_kept} existing, in '{arguments.out}'"
     )
     return 0
 
 
-@dataclass
-class PreparedPrediction:
-    """A checked ``predict`` run: everything :func:`prepare_prediction` decided before a model is built."""
-
-    arguments: argparse.Namespace
-    options: OutputOptions
-    device: torch.device | None
-    checkpoint: str
-    schedule: Schedule
-    network: dict[str, object]
-    reader: StereoReader
-    names: list[str] | None  # the left images' stems of frame folders; None for videos
-    input_size: FrameSize
-    writer: PredictionWriter
-
-
-def prepare_prediction(
-    arguments: argparse.Namespace, *, existing: ExistingPolicy | None = None, folder_ready: bool = False
-) -> PreparedPrediction:
-    """Check every option and input of ``predict`` and the output folder; builds and writes nothing.
-
-    ``existing`` replaces the policy of ``--overwrite``/``--resume``; ``folder_ready``: another
-    process prepared the output folder (``predict-many``, whose segments share it).
-    """
-    options = output_options(arguments)
-    device = checked_device(arguments.device)
-    checkpoint = checked_checkpoint(arguments.checkpoint)
-    plan, network = network_settings(arguments, checkpoint_metadata(checkpoint))
-    check_precision(network["precision"], resolve_device(arguments.device))
-    reader = open_stereo(arguments.left, arguments.right)
-    names = reader.frame_names if isinstance(reader, StereoFrameFolders) else None
-    input_size = first_frame_size(reader)
-    if reader.frame_count is not None:
-        check_point_cloud_frames(options.ply_frames, reader.frame_count)
-    writer = PredictionWriter(
-        Path(arguments.out),
-        options,
-        run_settings(arguments, options, checkpoint, network),
-        existing=existing or existing_policy(arguments),
-        scale_frames=plan.window_size,
-        folder_ready=folder_ready,
-    )
-    writer.check(names)
-    return PreparedPrediction(arguments, options, device, checkpoint, plan, network, reader, names, input_size, writer)
-
-
-def load_model(prepared: PreparedPrediction) -> StereoVideoModel:
-    """The model of a prepared run (its checkpoint, flow backend and device)."""
-    return StereoVideoModel.from_pretrained(
-        prepared.checkpoint, flow=prepared.network["flow"], device=prepared.device, progress=True
-    )
-
-
-def write_predictions(
-    prepared: PreparedPrediction,
-    model: StereoVideoModel,
-    *,
-    start: int = 0,
-    pairs: Iterable[StereoPair] | None = None,
-    written: range | None = None,
-    progress: Callable[[], object] | None = None,
-) -> int:
-    """Run the network over the input and write the files of its frames; returns the frames written.
-
-    ``pairs`` (default: the reader's) are the input from frame ``start`` on; only frames in
-    ``written`` (default: all) are written, the others being a segment's lead-in and tail
-    (``bidastereo.distributed``). ``progress`` is called once per frame written.
-    """
-    arguments, options, network, writer = prepared.arguments, prepared.options, prepared.network, prepared.writer
-    left_images: dict[int, np.ndarray] = {}
-    frames = model.stream(  # every setting given, so the run uses exactly what predict.json records
-        network_inputs(
-            prepared.reader if pairs is None else pairs, arguments.resize, options.ply_frames, left_images, start
+def prediction_job(
+    arguments: argparse.Namespace, left: str | Path, right: str | Path | None, out: str | Path
+) -> PredictionJob:
+    """The job of ``predict``'s options in ``arguments`` for one input and output folder."""
+    return PredictionJob(
+        left=Path(left),
+        right=None if right is None else Path(right),
+        out=Path(out),
+        checkpoint=arguments.checkpoint,
+        outputs=output_options(arguments),
+        network=NetworkSettings(
+            iters=arguments.iters,
+            window=arguments.window,
+            overlap=arguments.overlap,
+            schedule=arguments.schedule,
+            carry_state=arguments.carry_state,
+            flow=arguments.flow,
+            precision=arguments.precision,
+            device=arguments.device,
         ),
-        iters=network["iters"],
-        window=network["window"],
-        overlap=network["overlap"],
-        carry_state=network["carry_state"],
-        schedule=network["schedule"],
-        precision=network["precision"],
+        resize=arguments.resize,
+        existing="overwrite" if arguments.overwrite else "resume" if arguments.resume else "refuse",
+        threads=arguments.threads,
     )
-    count = 0
-    with writer:
-        for index, disparity in frames:
-            index += start
-            left_image = left_images.pop(index, None)
-            if written is not None and index not in written:
-                if index >= written.stop:
-                    break
-                continue
-            disparity = to_input_size(disparity, prepared.input_size).numpy()
-            writer.write(index, prepared.reader.frame_name(index), disparity, left_image)
-            count += 1
-            if progress is not None:
-                progress()
-    return count
 
 
 def predict_many(arguments: argparse.Namespace) -> int:
     """``bidastereo predict-many``: ``predict`` for every job of a manifest, on a Ray cluster;
     exit status 1 when a job failed (``docs/distributed.md``)."""
-    from .distributed import read_manifest, run_jobs, summary_table
+    from .distributed import ClusterOptions, read_manifest, run_jobs, summary_table
 
-    jobs = read_manifest(arguments.manifest)
+    jobs = [prediction_job(arguments, job.left, job.right, job.out) for job in read_manifest(arguments.manifest)]
+    cluster = ClusterOptions(
+        address=arguments.ray_address,
+        num_cpus=arguments.num_cpus,
+        cpus_per_task=arguments.cpus_per_task,
+        gpus_per_task=arguments.gpus_per_task,
+        workers=arguments.workers,
+        segment_frames=arguments.segment_frames,
+        max_retries=arguments.max_retries,
+    )
     start = time.perf_counter()
-    results = run_jobs(jobs, arguments, progress=True)
+    results = run_jobs(jobs, cluster, progress=True)
     print(summary_table(results))
     print(f"in {time.perf_counter() - start:.1f} s")
     return 0 if all(result.ok for result in results) else 1
@@ -267,140 +203,6 @@ def output_options(arguments: argparse.Namespace) -> OutputOptions:
         viz_fps=arguments.viz_fps,
         ply_frames=ply_frames,
     )
-
-
-def checked_device(name: str | None) -> torch.device | None:
-    """``--device`` as a torch device (``None``: the model's default choice)."""
-    return None if name is None else resolve_device(name)
-
-
-def checked_checkpoint(value: str) -> str:
-    """``--checkpoint``: an existing file or a registered name (packaged, or downloaded once, on purpose)."""
-    if Path(value).expanduser().is_file():
-        return value
-    if value in list_pretrained():
-        if PRETRAINED[value].packaged is not None:
-            packaged_checkpoint(value)  # a clear error now if this installation lacks the file
-        else:
-            logger.info("checkpoint %r is downloaded into the cache unless it is there already", value)
-        return value
-    raise CheckpointError(
-        f"--checkpoint {value!r} is neither an existing file nor a registered name ({', '.join(list_pretrained())})"
-    )
-
-
-def checkpoint_metadata(checkpoint: str) -> TrainedMetadata | None:
-    """The header of a checkpoint trained by this library (flow, recommended settings), read
-    before the model is built; ``None`` for the authors' checkpoints."""
-    path = Path(checkpoint).expanduser()
-    if path.is_file():
-        return read_trained_metadata(path)
-    if PRETRAINED[checkpoint].packaged is not None:
-        return read_trained_metadata(packaged_checkpoint(checkpoint))
-    return None  # the downloaded names are the authors' checkpoints, which recommend nothing
-
-
-def network_settings(
-    arguments: argparse.Namespace, trained: TrainedMetadata | None
-) -> tuple[Schedule, dict[str, object]]:
-    """The schedule and every network setting of the run: the options given, else the
-    checkpoint's recommendation, else the library's defaults (``resolve_settings``)."""
-    chosen = resolve_settings(
-        trained.recommended if trained is not None else {},
-        iters=arguments.iters,
-        window=arguments.window,
-        overlap=arguments.overlap,
-        schedule=arguments.schedule,
-    )
-    plan = make_schedule(chosen["schedule"], chosen["window"], chosen["overlap"])
-    return plan, {
-        "iters": chosen["iters"],
-        "window": plan.window_size,
-        "overlap": getattr(plan, "overlap", None),
-        "carry_state": chosen["carry_state"],
-        "schedule": plan.name,
-        "flow": arguments.flow or (trained.flow if trained is not None else "raft"),
-        "precision": arguments.precision,
-    }
-
-
-def first_frame_size(reader: StereoReader) -> FrameSize:
-    """Read the first pair (so that an unreadable input fails before any work) for its size."""
-    with closing(iter(reader)) as pairs:
-        pair = next(pairs, None)
-    if pair is None:
-        raise InputError("the stereo input has no frames")
-    return pair[0].shape[0], pair[0].shape[1]
-
-
-def check_point_cloud_frames(frames: frozenset[int], frame_count: int) -> None:
-    """Every ``--ply`` index must name a frame of the input."""
-    outside = sorted(index for index in frames if index >= frame_count)
-    if outside:
-        raise InputError(
-            f"--ply asks for frame {outside[0]}, but the input has {frame_count} frames (0 to {frame_count - 1})"
-        )
-
-
-def existing_policy(arguments: argparse.Namespace) -> ExistingPolicy:
-    """What ``--overwrite`` / ``--resume`` say about existing output files."""
-    return "overwrite" if arguments.overwrite else "keep" if arguments.resume else "refuse"
-
-
-def run_settings(
-    arguments: argparse.Namespace, options: OutputOptions, checkpoint: str, network: dict[str, object]
-) -> dict[str, object]:
-    """Everything that determines the output values, as used; ``--resume`` requires the same."""
-    checkpoint_path = Path(checkpoint).expanduser()
-    return {
-        "bidastereo": __version__,
-        "left": str(Path(arguments.left).resolve()),
-        "right": str(Path(arguments.right).resolve()) if arguments.right is not None else None,
-        "checkpoint": str(checkpoint_path.resolve()) if checkpoint_path.is_file() else checkpoint,
-        "resize": list(arguments.resize) if arguments.resize else None,
-        "iters": network["iters"],
-        "window": network["window"],
-        "overlap": network["overlap"],
-        "carry_state": network["carry_state"],
-        "schedule": network["schedule"],
-        "flow": network["flow"],
-        "precision": network["precision"],
-        "device": str(resolve_device(arguments.device)),  # float results differ between devices
-        "focal": options.focal,
-        "baseline": options.baseline,
-        "viz_max": options.viz_max,
-    } | (
-        # predict-many's segments restart the carried motion state, which changes the values
-        {"segment_frames": arguments.segment_frames}
-        if network["carry_state"] and getattr(arguments, "segment_frames", None)
-        else {}
-    )
-
-
-def network_inputs(
-    pairs: Iterable[StereoPair],
-    size: FrameSize | None,
-    keep: frozenset[int],
-    kept: dict[int, np.ndarray],
-    start: int = 0,
-) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """The pairs (frames ``start``, ``start + 1``, ...) at the network's size; input-size left
-    frames in ``keep`` go to ``kept``."""
-    for index, (left, right) in enumerate(pairs, start):
-        if index in keep:
-            kept[index] = left
-        yield resize_frame(left, size), resize_frame(right, size)
-
-
-def to_input_size(disparity: Tensor, size: FrameSize) -> Tensor:
-    """Disparity computed at another size, at ``size``: bilinear, values times the width ratio."""
-    height, width = disparity.shape
-    if (height, width) == tuple(size):
-        return disparity
-    resized = torch.nn.functional.interpolate(
-        disparity[None, None], size=size, mode="bilinear", align_corners=False
-    )
-    return resized[0, 0] * (size[1] / width)
 
 
 # --------------------------------------------------------------------------------- convert-weights
@@ -520,6 +322,52 @@ def report_scores(
     return 0
 
 
+# --------------------------------------------------------------------------------- demo
+def demo(arguments: argparse.Namespace) -> int:
+    """``bidastereo demo``: the whole main job offline, on the embedded default (``bidastereo-compact``):
+    write the quick-start synthetic clip, predict it, score it against its exact ground truth,
+    and write a picture (left frame, ground truth, prediction)."""
+    import numpy as np
+
+    from .io import colorize_disparity, write_rgb_png
+    from .metrics import sequence_metrics
+    from .synthetic import QUICK_START, generate_clip, save_clip
+
+    out = Path(arguments.out)
+    clip = generate_clip(0, QUICK_START)
+    save_clip(clip, out / "clip", overwrite=arguments.overwrite)
+    job = PredictionJob(
+        out / "clip" / "left", out / "clip" / "right", out / "prediction", "bidastereo-compact",
+        outputs=OutputOptions(visualisations=("png",)), network=NetworkSettings(device=arguments.device),
+        existing="overwrite" if arguments.overwrite else "refuse", threads=arguments.threads,
+    )  # fmt: skip
+    report = run_prediction(job, progress=True)
+    disparity = np.stack([np.load(path) for path in sorted((out / "prediction" / "disparity").glob("frame_*.npy"))])
+    scores = sequence_metrics(disparity, clip.disparity, clip.visible)
+    middle = len(disparity) // 2
+    top = float(clip.disparity[middle].max())
+    picture = np.concatenate(
+        [clip.left[middle], colorize_disparity(clip.disparity[middle], top), colorize_disparity(disparity[middle], top)],
+        axis=1,
+    )
+    write_rgb_png(out / "demo.png", picture, overwrite=arguments.overwrite)
+    print(
+        f"{report.frames_written} frames of {QUICK_START.width}x{QUICK_START.height} in {report.seconds:.1f} s; "
+        f"EPE {scores['epe_mean']:.3f} px, TEPE {scores['temp_epe_mean']:.3f} px on visible pixels; "
+        f"'{out / 'demo.png'}' shows frame {middle}: left, ground truth, prediction"
+    )
+    return 0
+
+
+def add_demo_arguments(run: argparse.ArgumentParser) -> None:
+    """The options of ``demo``."""
+    run.add_argument("out", metavar="OUT", nargs="?", default="bidastereo-demo", help="folder (default bidastereo-demo)")
+    run.add_argument("--device", help="cpu, cuda, mps (default: CUDA, else MPS, else CPU)")
+    run.add_argument("--threads", type=positive_integer, help="torch CPU threads (default: all cores)")
+    run.add_argument("--overwrite", action="store_true", help="replace an earlier demo in OUT")
+    run.set_defaults(command=demo)
+
+
 # --------------------------------------------------------------------------------- synth and train
 def synth(arguments: argparse.Namespace) -> int:
     """Write a procedural clip with its exact ground truth (``bidastereo.synthetic``)."""
@@ -551,6 +399,8 @@ def train(arguments: argparse.Namespace) -> int:
         changes["height"], changes["width"] = arguments.size
     recipe = Recipe(**{**asdict(base), **changes})
     card = _export_card(arguments.export_metadata)  # a bad card fails now, not after hours of training
+    if arguments.export_now and not arguments.export:
+        raise InputError("--export-now needs --export OUT.safetensors")
     if arguments.export:
         if recipe.flow == "raft":
             raise InputError("--export writes checkpoints without RAFT, so a model trained with flow 'raft' cannot be "
@@ -561,7 +411,8 @@ def train(arguments: argparse.Namespace) -> int:
     trainer = Trainer(recipe, arguments.run, device=resolve_device(arguments.device or "cpu"))
     if trainer.state.step:
         print(f"resuming {arguments.run} at step {trainer.state.step} of {recipe.steps}", file=sys.stderr)
-    trainer.run(progress=not arguments.no_progress)
+    if not arguments.export_now:
+        trainer.run(progress=not arguments.no_progress)
     state = trainer.state
     print(f"step {state.step} of {recipe.steps}; best validation EPE {state.best_validation_epe:.3f} px; "
           f"{state.elapsed_seconds / 3600:.2f} h of training in {arguments.run}")
@@ -597,8 +448,9 @@ def add_synth_arguments(make: argparse.ArgumentParser) -> None:
 def add_train_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("run", metavar="RUN", help="run folder: checkpoint.pt, train.log, recipe.json; resumed if present")
     run.add_argument("--recipe", choices=tuple(RECIPES), default="compact",
-                     help="starting recipe: compact (stage 1 of the shipped model, default), compact-stream "
-                     "(its stage 2) or default (Recipe())")
+                     help="starting recipe: compact (0.2.0's bidastereo-compact from scratch, default), compact-general "
+                     "(fine-tuning those weights on data built to generalize), compact-stream (stream training from a "
+                     "finished compact run; not part of a shipped model) or default (Recipe())")
     run.add_argument("--config", help="compact, official, or a JSON file of BiDAStereoConfig.to_dict()")
     run.add_argument("--steps", type=positive_integer)
     run.add_argument("--batch-size", type=positive_integer)
@@ -622,6 +474,8 @@ def add_train_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--export", metavar="OUT.safetensors", help="when the run is complete, save its fp16 weights here")
     run.add_argument("--export-metadata", metavar="CARD.json",
                      help="JSON object merged into the export's metadata; its 'recommended' key sets the inference defaults")
+    run.add_argument("--export-now", action="store_true",
+                     help="export the run's weights as they are, without training further (a stretch of an unfinished run)")
     run.add_argument("--overwrite", action="store_true", help="replace the --export file if it exists")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.set_defaults(command=train)
@@ -658,7 +512,7 @@ def positive_integer(text: str) -> int:
 
 # --------------------------------------------------------------------------------- parser and main
 def build_parser() -> argparse.ArgumentParser:
-    """The ``bidastereo`` argument parser with its three commands."""
+    """The ``bidastereo`` argument parser with its seven commands (the module's docstring lists them)."""
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="diagnostics on stderr (-vv: more)")
     parser = argparse.ArgumentParser(
@@ -676,6 +530,9 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     convert.set_defaults(command=convert_weights)
     add_evaluate_arguments(commands.add_parser("evaluate", parents=[common], help="metrics against ground truth"))
+    add_demo_arguments(
+        commands.add_parser("demo", parents=[common], help="synthetic clip, predict, score, picture: all offline")
+    )
     add_synth_arguments(commands.add_parser("synth", parents=[common], help="a synthetic stereo clip with ground truth"))
     add_train_arguments(commands.add_parser("train", parents=[common], help="train or fine-tune the stereo network"))
     return parser
@@ -724,11 +581,23 @@ def add_prediction_options(run: argparse.ArgumentParser) -> None:
     run.add_argument("--device", help="cpu, cuda, cuda:1, mps (default: CUDA, else MPS, else CPU)")
     run.add_argument(
         "--precision", choices=PRECISIONS, default="fp32",
-        help="fp32 (exact, default), bf16 (CPU, CUDA: about 2x faster on CPUs with AVX-512 BF16), fp16 (CUDA, MPS)",
+        help="fp32 (exact, default), bf16 (CPU, CUDA: 2.1x the frames/s of fp32 measured on an AMD EPYC with "
+        "AVX-512 BF16, no AMX; the gain depends on the CPU), fp16 (CUDA, MPS)",
+    )
+    run.add_argument(
+        "--carry-state", action=argparse.BooleanOptionalAction,
+        help="carry the motion state between windows (stream schedule; default: the checkpoint's recommendation, else off)",
+    )
+    run.add_argument(
+        "--threads", type=positive_integer,
+        help="torch CPU threads (default: all cores for predict, --cpus-per-task for predict-many); the same "
+        "count gives the same bits",
     )
     existing = run.add_mutually_exclusive_group()
     existing.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    existing.add_argument("--resume", action="store_true", help="finish an interrupted run into --out")
+    existing.add_argument(
+        "--resume", action="store_true", help="finish an interrupted run into --out, from where it stopped"
+    )
 
 
 def add_cluster_options(run: argparse.ArgumentParser) -> None:

@@ -80,7 +80,10 @@ class BiDAStereoConfig:
 
     raft: RAFTConfig = field(default_factory=RAFTConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)
-    iters: int = 20  # refinement iterations at 1/4; half as many at 1/8 and at 1/16
+    # Not read by the model: a call's iterations are ``predict``/``stream``'s ``iters`` (else the
+    # checkpoint's recommendation, else 20; bidastereo-compact recommends 6). Kept so that saved
+    # configs (every trained checkpoint's holds it) still load: from_dict refuses missing keys.
+    iters: int = 20
     pad_multiple: int = 32  # frames are padded to multiples of this
     min_padded_size: int = 128  # RAFT's 4-level pyramid needs padded sides of at least this
 

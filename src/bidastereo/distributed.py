@@ -1,22 +1,20 @@
 """Many stereo videos, or one long video, on a Ray cluster (``docs/distributed.md``).
 
-A *job* is what one ``bidastereo predict`` does: a stereo input and an output folder, with the
-options of ``predict``; its folder ends up holding exactly the files ``predict`` writes, since
-the workers run the command line's own code (:func:`bidastereo.cli.prepare_prediction`,
-:func:`~bidastereo.cli.write_predictions`). Jobs run as tasks of Ray actors that each hold one
-model, loaded by their first task, and the resources asked for a task (CPUs, a GPU fraction).
-A long video can be cut into segments of consecutive frames that run in parallel: each one
-starts a little early on the sequential run's window grid and drops that lead-in, so with
+A job is a :class:`bidastereo.jobs.PredictionJob`: what one ``bidastereo predict`` does, a
+stereo input and an output folder with its options; its folder ends up holding exactly the files
+``predict`` writes, since the workers run :func:`bidastereo.jobs.run_prediction`. This module only
+plans, dispatches and collects: jobs run as tasks of Ray actors that each hold one model, loaded
+by their first task, and the resources asked for a task (CPUs, a GPU fraction). A long video can
+be cut into segments of consecutive frames that run in parallel (:func:`plan_segments`): each
+one starts a little early on the sequential run's window grid and drops that lead-in, so with
 ``carry_state`` off every frame comes out bit for bit as in one sequential run.
 
-Ray is imported only when a run starts (``pip install "bidastereo[ray]"``); without an address,
+Ray is imported only when a run starts (``pip install ".[ray]"`` in a checkout); without an address,
 a local instance is started that listens and connects on loopback addresses only.
 """
 
 from __future__ import annotations
 
-import argparse
-import copy
 import csv
 import io
 import json
@@ -27,25 +25,51 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from contextlib import closing, contextmanager
-from dataclasses import dataclass, field
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
 import torch
 
-from . import cli
-from .errors import BiDAStereoError, InputError, ReadError, ShapeError
-from .io import StereoFrameFolders, StereoReader, remove_stale_temporaries
-from .io.frames import StereoPair
-from .io.images import FrameSize
+from .errors import BiDAStereoError, InputError, ReadError
+from .io import remove_stale_temporaries
+from .jobs import (
+    STREAM_WARMUP_WINDOWS,
+    NetworkSettings,
+    OutputOptions,
+    PredictionJob,
+    Segment,
+    load_model,
+    plan_segments,
+    prepare_prediction,
+    run_prediction,
+)
 from .outputs import OUTPUT_SUBFOLDERS
-from .schedule import Schedule, StreamSchedule, Window, plan
+
+__all__ = [
+    "LOOPBACK_ENVIRONMENT",
+    "MANIFEST_FIELDS",
+    "RAY_EXTRA",
+    "STREAM_WARMUP_WINDOWS",
+    "ClusterOptions",
+    "Job",
+    "JobResult",
+    "RayNotInstalledError",
+    "Segment",
+    "check_segment_options",
+    "local_cluster",
+    "plan_segments",
+    "predict_many",
+    "read_manifest",
+    "run_jobs",
+    "summary_table",
+]
 
 logger = logging.getLogger(__name__)
 
 #: How to install what this module needs.
-RAY_EXTRA = 'pip install "bidastereo[ray]"'
+RAY_EXTRA = 'pip install ".[ray]" in a checkout of bidastereo (the ray extra)'
 
 #: The environment a local Ray instance is started in, so that it uses loopback addresses only:
 #: the node's address is 127.0.0.1 (Ray otherwise finds the interface's address by routing a
@@ -60,12 +84,6 @@ LOOPBACK_ENVIRONMENT: Mapping[str, str] = {
     "no_proxy": "127.0.0.1,localhost,::1",
     "NO_PROXY": "127.0.0.1,localhost,::1",
 }
-
-#: Windows a ``"stream"`` segment runs before the first one whose outputs it writes. The engine
-#: reuses the features and flows (and RAFT its frame encodings) that the previous window
-#: computed, in batches whose composition depends on that window, so a window's output is
-#: exactly the sequential run's only when the window before it ran as in that run too.
-STREAM_WARMUP_WINDOWS = 2
 
 MANIFEST_FIELDS = ("left", "right", "out")
 
@@ -171,127 +189,6 @@ def _manifest_path(manifest: Path, value: str) -> Path:
     return path if path.is_absolute() else manifest.parent.resolve() / path
 
 
-# --------------------------------------------------------------------------------- segments
-@dataclass(frozen=True)
-class Segment:
-    """A part of a job: the network runs on frames ``[start, stop)`` and the files of the frames
-    in ``written`` are written; the others are the lead-in and the tail that give its windows
-    (and the engine's caches) those of the sequential run. ``last``: the input ends at ``stop``."""
-
-    start: int
-    stop: int
-    written: range
-    last: bool
-
-
-def plan_segments(schedule: Schedule, total: int, segment_frames: int) -> list[Segment]:
-    """Cut a video of ``total`` frames into segments that write about ``segment_frames`` frames each.
-
-    A segment starts on a window of the sequential run (:func:`~bidastereo.schedule.plan`) and
-    writes the frames of whole windows. ``"stream"`` segments run :data:`STREAM_WARMUP_WINDOWS`
-    windows before their first written one; ``"official"`` windows are independent and need
-    none. A cut is made only where a run on the segment's frames alone reproduces every window
-    it writes from (checked by planning that run), and a last segment shorter than half the
-    others joins the one before it. With ``carry_state`` off, the segments' outputs are then
-    those of the sequential run, bit for bit.
-    """
-    if segment_frames < 1:
-        raise InputError(f"segment_frames must be at least 1, got {segment_frames}")
-    steps = plan(schedule, total)
-    warmup = STREAM_WARMUP_WINDOWS if isinstance(schedule, StreamSchedule) else 0
-    first = [window.frames[emitted.start] for window, emitted in steps] + [total]
-    starts = [0]
-    for index in range(1, len(steps)):
-        if first[index] - first[starts[-1]] >= segment_frames and _reproduced(
-            schedule, steps, max(0, starts[-1] - warmup), starts[-1], index, total, warmup
-        ):
-            starts.append(index)
-    while len(starts) > 1 and (
-        total - first[starts[-1]] < segment_frames / 2
-        or not _reproduced(schedule, steps, max(0, starts[-1] - warmup), starts[-1], len(steps), total, warmup)
-    ):
-        starts.pop()
-    segments = []
-    for number, first_window in enumerate(starts):
-        stop_window = starts[number + 1] if number + 1 < len(starts) else len(steps)
-        last = stop_window == len(steps)
-        segments.append(
-            Segment(
-                start=steps[max(0, first_window - warmup)][0].start,
-                stop=total if last else steps[stop_window - 1][0].stop,
-                written=range(first[first_window], first[stop_window]),
-                last=last,
-            )
-        )
-    return segments
-
-
-def _reproduced(
-    schedule: Schedule,
-    steps: list[tuple[Window, range]],
-    run_window: int,
-    first_window: int,
-    stop_window: int,
-    total: int,
-    warmup: int,
-) -> bool:
-    """Whether a run from window ``run_window``'s start (to the end of window ``stop_window - 1``,
-    or of the video) emits the frames of windows ``first_window .. stop_window - 1`` from the same
-    windows as the whole run, each after at least ``warmup`` windows of its own (or from frame 0)."""
-    start = steps[run_window][0].start
-    stop = total if stop_window == len(steps) else steps[stop_window - 1][0].stop
-    part = plan(schedule, stop - start)
-    for index in range(first_window, stop_window):
-        position = index - run_window
-        if position >= len(part) or (run_window > 0 and position < warmup):
-            return False
-        (window, emitted), (own_window, own_emitted) = steps[index], part[position]
-        if own_window.frames != tuple(frame - start for frame in window.frames):
-            return False
-        own = {own_window.frames[slot] for slot in own_emitted}
-        if any(window.frames[slot] - start not in own for slot in emitted):
-            return False
-    return True
-
-
-def _segment_pairs(reader: StereoReader, segment: Segment, size: FrameSize) -> Iterator[StereoPair]:
-    """The input's frames ``segment.start`` to ``segment.stop - 1``; an error (before the windows
-    at the end are decided) if the input holds fewer, or, for the last segment, more."""
-    with closing(_pairs_from(reader, segment.start)) as pairs:
-        for index in range(segment.start, segment.stop):
-            pair = next(pairs, None)
-            if pair is None:
-                raise InputError(
-                    f"the input ended after {index} frames, fewer than the frame count of its header; run this job "
-                    "without segment_frames (--segment-frames)"
-                )
-            if index == segment.start and pair[0].shape[:2] != tuple(size):
-                raise ShapeError(
-                    f"frame {index} is {pair[0].shape[0]}x{pair[0].shape[1]} (HxW), but the first frame is {size[0]}x{size[1]}"
-                )
-            yield pair
-        if segment.last and next(pairs, None) is not None:
-            raise InputError(
-                f"the input has more frames than the {segment.stop} of its header; run this job without "
-                "segment_frames (--segment-frames)"
-            )
-
-
-def _pairs_from(reader: StereoReader, start: int) -> Iterator[StereoPair]:
-    """The reader's pairs from frame ``start`` on: frame folders skip the files before it, videos
-    decode and drop the frames before it (seeking is not frame-exact with every codec)."""
-    if isinstance(reader, StereoFrameFolders):
-        part = copy.copy(reader)
-        part.left_paths, part.right_paths = reader.left_paths[start:], reader.right_paths[start:]
-        yield from part
-        return
-    with closing(iter(reader)) as pairs:
-        for _ in range(start):
-            if next(pairs, None) is None:
-                return
-        yield from pairs
-
-
 # --------------------------------------------------------------------------------- results
 @dataclass
 class JobResult:
@@ -300,7 +197,7 @@ class JobResult:
     ``seconds`` they took (summed over tasks run in parallel); ``segments``: tasks it was cut
     into; ``model_loads``: how many of them had to load the model (each worker loads it once)."""
 
-    job: Job
+    job: PredictionJob
     status: Literal["done", "complete", "failed"] = "done"
     frames: int = 0
     seconds: float = 0.0
@@ -430,21 +327,21 @@ class _PredictionWorker:
     def __init__(self) -> None:
         self._model: Any = None
 
-    def plan(self, arguments: argparse.Namespace, segment_frames: int | None) -> _JobPlan:
+    def plan(self, job: PredictionJob, segment_frames: int | None) -> _JobPlan:
         """Check the job as ``predict`` does, prepare its output folder, and cut it into segments."""
-        prepared = cli.prepare_prediction(arguments)
+        prepared = prepare_prediction(job, extra_settings=_extra_settings(job, segment_frames))
         reader, writer = prepared.reader, prepared.writer
-        total = reader.frame_count
+        total = prepared.total
         names = prepared.names or ([reader.frame_name(index) for index in range(total)] if total is not None else None)
-        if arguments.resume and prepared.names is not None and writer.is_complete(prepared.names):
+        if job.existing == "resume" and prepared.names is not None and writer.is_complete(prepared.names):
             return _JobPlan([], 0, complete=True)
         writer.prepare_folder()
         if segment_frames and total is None:
-            logger.warning("%s: the input's frame count is unknown, so it runs as one task", arguments.out)
+            logger.warning("%s: the input's frame count is unknown, so it runs as one task", job.out)
         segments = plan_segments(prepared.schedule, total, segment_frames) if segment_frames and total else []
         if len(segments) < 2:
             return _JobPlan([None], total)
-        if arguments.resume:
+        if job.existing == "resume":
             segments = [
                 segment
                 for segment in segments
@@ -453,16 +350,25 @@ class _PredictionWorker:
         return _JobPlan(list(segments), sum(len(segment.written) for segment in segments), complete=not segments)
 
     def run(
-        self, arguments: argparse.Namespace, segment: Segment | None, task: tuple[int, int], progress: Any
+        self,
+        job: PredictionJob,
+        segment_frames: int | None,
+        threads: int,
+        segment: Segment | None,
+        task: tuple[int, int],
+        progress: Any,
     ) -> _TaskResult:
-        """Write the job's files (of the segment's frames): ``predict`` into a prepared folder;
-        the frames written so far go to the ``progress`` actor as ``task``'s count."""
+        """Write the job's files (of the segment's frames) into its prepared folder; the frames
+        written so far go to the ``progress`` actor as ``task``'s count."""
         started = time.perf_counter()
-        prepared = cli.prepare_prediction(arguments, existing="keep", folder_ready=True)
+        job = replace(job, threads=job.threads or threads)
+        prepared = prepare_prediction(
+            job, extra_settings=_extra_settings(job, segment_frames), existing="keep", folder_ready=True
+        )
         loaded_model = self._model is None
+        torch.set_num_threads(job.threads)  # the CPUs this worker holds, or the job's --threads
         if loaded_model:
-            torch.set_num_threads(max(1, int(arguments.cpus_per_task)))  # the CPUs this worker holds
-            self._model = cli.load_model(prepared)
+            self._model = load_model(prepared)
         reader = prepared.reader
         if segment is None:  # the job's only task: every leftover of a killed attempt is its own
             stems, folders = None, [prepared.writer.folder]
@@ -474,61 +380,103 @@ class _PredictionWorker:
                 logger.info("removed %s, left by an interrupted attempt", path)
         written = 0
 
-        def report() -> None:
+        def report(done: int, total: int | None) -> None:
             nonlocal written
-            written += 1
+            written = done
             progress.report.remote(task, written)
 
-        if segment is None:
-            frames = cli.write_predictions(prepared, self._model, progress=report)
-            cli.check_point_cloud_frames(prepared.options.ply_frames, frames)
-        else:
-            pairs = _segment_pairs(reader, segment, prepared.input_size)
-            frames = cli.write_predictions(
-                prepared, self._model, start=segment.start, pairs=pairs, written=segment.written, progress=report
-            )
-        return _TaskResult(frames, time.perf_counter() - started, loaded_model)
+        result = run_prediction(prepared, self._model, progress=report, segment=segment)
+        return _TaskResult(result.frames_written, time.perf_counter() - started, loaded_model)
+
+
+def _extra_settings(job: PredictionJob, segment_frames: int | None) -> dict[str, object]:
+    """What ``predict.json`` records beyond ``predict``'s settings: segments of a carrying run
+    restart the carried motion state, which changes the values."""
+    from .jobs import checkpoint_metadata, checked_checkpoint, network_settings
+
+    if not segment_frames:
+        return {}
+    _, network = network_settings(job.network, checkpoint_metadata(checked_checkpoint(job.checkpoint)))
+    return {"segment_frames": segment_frames} if network["carry_state"] else {}
 
 
 # --------------------------------------------------------------------------------- running jobs
-def check_segment_options(arguments: argparse.Namespace) -> None:
+@dataclass(frozen=True)
+class ClusterOptions:
+    """Where and how jobs run (``predict-many``'s cluster options, ``docs/cli.md``).
+
+    ``address``: ``ray.init(address=...)`` (``None``: the cluster this process initialised, else
+    a local loopback-only instance of ``num_cpus`` CPUs); ``cpus_per_task``/``gpus_per_task``:
+    what a worker holds (its torch threads are ``cpus_per_task`` unless a job gives ``threads``);
+    ``workers``: how many (default: as many as fit); ``segment_frames``: cut longer videos into
+    segments of about that many frames; ``max_retries``: restarts of a worker that died, and
+    retries of its task.
+    """
+
+    address: str | None = None
+    num_cpus: int | None = None
+    cpus_per_task: float = 1.0
+    gpus_per_task: float = 0.0
+    workers: int | None = None
+    segment_frames: int | None = None
+    max_retries: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.cpus_per_task > 0:
+            raise InputError(f"cpus_per_task must be > 0, got {self.cpus_per_task!r}")
+        if not self.gpus_per_task >= 0:
+            raise InputError(f"gpus_per_task must be >= 0, got {self.gpus_per_task!r}")
+        for name in ("num_cpus", "workers", "segment_frames"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise InputError(f"{name} must be an integer >= 1, got {value!r}")
+        if not isinstance(self.max_retries, int) or self.max_retries < 0:
+            raise InputError(f"max_retries must be an integer >= 0, got {self.max_retries!r}")
+
+
+def check_segment_options(job: PredictionJob, segment_frames: int | None) -> None:
     """Refuse outputs that segments written in parallel cannot produce as one sequential run does."""
-    if not getattr(arguments, "segment_frames", None):
+    if not segment_frames:
         return
-    visualisations = arguments.viz or ()
+    visualisations = job.outputs.visualisations
     if "mp4" in visualisations:
         raise InputError("--segment-frames writes segments of a video in parallel, so one viz.mp4 cannot be written; "
                          "drop --viz mp4 or the segments")
-    if "png" in visualisations and arguments.viz_max is None:
+    if "png" in visualisations and job.outputs.viz_max is None:
         raise InputError("--segment-frames with --viz png needs --viz-max: without it the colour scale comes from "
                          "the first window, which the other segments do not see")
 
 
 def run_jobs(
-    jobs: Sequence[Job],
-    arguments: argparse.Namespace,
+    jobs: Sequence[PredictionJob],
+    cluster: ClusterOptions | None = None,
     *,
     progress: bool | Callable[[int, int | None], object] | None = None,
 ) -> list[JobResult]:
-    """Run every job with the options of ``bidastereo predict-many`` in ``arguments`` (the CLI's
-    namespace: ``predict``'s options and the cluster's); one result per job, in order."""
-    cli.output_options(arguments)  # option errors now, once, rather than in every job
-    check_segment_options(arguments)
+    """Run every job on a Ray cluster (``cluster``: where and how; default :class:`ClusterOptions`());
+    one result per job, in order. The jobs' own fields are checked first, once, before any
+    cluster starts; a job whose input or folder is bad fails alone, in its result."""
+    from .jobs import check_job
+
+    cluster = cluster or ClusterOptions()
     if not jobs:
         raise InputError("no jobs to run")
-    with _cluster(arguments.ray_address, arguments.num_cpus) as ray:
+    for job in jobs:
+        check_job(job)
+        check_segment_options(job, cluster.segment_frames)
+    with _cluster(cluster.address, cluster.num_cpus) as ray:
         progress_counter = ray.remote(num_cpus=0)(_Progress).remote()
         worker_class = ray.remote(_PredictionWorker).options(
-            num_cpus=arguments.cpus_per_task,
-            num_gpus=arguments.gpus_per_task,
-            max_restarts=arguments.max_retries,
-            max_task_retries=arguments.max_retries,
+            num_cpus=cluster.cpus_per_task,
+            num_gpus=cluster.gpus_per_task,
+            max_restarts=cluster.max_retries,
+            max_task_retries=cluster.max_retries,
         )
-        count = arguments.workers or _workers_that_fit(ray, arguments.cpus_per_task, arguments.gpus_per_task)
+        count = cluster.workers or _workers_that_fit(ray, cluster.cpus_per_task, cluster.gpus_per_task)
         workers = [worker_class.remote() for _ in range(count)]
-        logger.info("%d workers, %g CPUs and %g GPUs each", count, arguments.cpus_per_task, arguments.gpus_per_task)
+        logger.info("%d workers, %g CPUs and %g GPUs each", count, cluster.cpus_per_task, cluster.gpus_per_task)
         try:
-            return _Dispatcher(ray, jobs, arguments, workers, progress_counter, progress).run()
+            return _Dispatcher(ray, list(jobs), cluster, workers, progress_counter, progress).run()
         finally:
             for actor in [*workers, progress_counter]:
                 ray.kill(actor)
@@ -553,8 +501,8 @@ class _Dispatcher:
     """Gives each idle worker the next task (a job's plan first, then its segments) until all ran."""
 
     ray: Any
-    jobs: Sequence[Job]
-    arguments: argparse.Namespace
+    jobs: Sequence[PredictionJob]
+    cluster: ClusterOptions
     workers: list[Any]
     progress_counter: Any
     progress: bool | Callable[[int, int | None], object] | None
@@ -563,11 +511,6 @@ class _Dispatcher:
 
     def __post_init__(self) -> None:
         self.results = [JobResult(job) for job in self.jobs]
-
-    def job_arguments(self, index: int) -> argparse.Namespace:
-        job = self.jobs[index]
-        right = str(job.right) if job.right is not None else None
-        return argparse.Namespace(**{**vars(self.arguments), "left": str(job.left), "right": right, "out": str(job.out)})
 
     def run(self) -> list[JobResult]:
         ray = self.ray
@@ -579,12 +522,15 @@ class _Dispatcher:
             while pending or running:
                 while idle and pending:
                     index, segment, is_plan = pending.popleft()
-                    worker, arguments = idle.pop(), self.job_arguments(index)
+                    worker, job, cluster = idle.pop(), self.jobs[index], self.cluster
                     if is_plan:
-                        reference = worker.plan.remote(arguments, self.arguments.segment_frames)
+                        reference = worker.plan.remote(job, cluster.segment_frames)
                     else:
                         task = (index, segment.start if segment else 0)
-                        reference = worker.run.remote(arguments, segment, task, self.progress_counter)
+                        threads = max(1, int(cluster.cpus_per_task))
+                        reference = worker.run.remote(
+                            job, cluster.segment_frames, threads, segment, task, self.progress_counter
+                        )
                     running[reference] = (worker, index, segment, is_plan)
                 if not running:  # every worker died for good
                     for index, _, _ in pending:
@@ -666,7 +612,7 @@ def _progress_reporter(
 
 
 def predict_many(
-    jobs: Iterable[Job],
+    jobs: Iterable[Job | PredictionJob],
     checkpoint: str | os.PathLike[str],
     *,
     formats: Sequence[str] = (),
@@ -682,8 +628,11 @@ def predict_many(
     window: int | None = None,
     overlap: int | None = None,
     schedule: str | None = None,
+    carry_state: bool | None = None,
     flow: str | None = None,
     device: str | None = None,
+    precision: str = "fp32",
+    threads: int | None = None,
     existing: Literal["refuse", "overwrite", "resume"] = "refuse",
     segment_frames: int | None = None,
     address: str | None = None,
@@ -693,53 +642,54 @@ def predict_many(
     max_retries: int = 3,
     num_cpus: int | None = None,
     progress: bool | Callable[[int, int | None], object] | None = None,
-    **options: Any,
 ) -> list[JobResult]:
     """Run ``bidastereo predict`` for every job on a Ray cluster; one :class:`JobResult` per job.
 
     The options are those of ``bidastereo predict`` and ``predict-many`` (``formats`` is
     ``--format``, ``existing`` ``--overwrite``/``--resume``, ``address`` ``--ray-address``; see
-    ``docs/cli.md``) and are checked by the same parser; ``options`` passes any other option of
-    ``predict`` by its name (``precision="bf16"`` for ``--precision bf16``). Without ``address``
-    the run uses the cluster this process initialised, else a local loopback-only instance
-    (:func:`local_cluster`). A job that fails is reported in its result; the others go on.
+    ``docs/cli.md``), made into one :class:`~bidastereo.jobs.PredictionJob` per
+    :class:`Job` (a ``PredictionJob`` given is run as it is, ``checkpoint`` and the options
+    aside) and a :class:`ClusterOptions`, then :func:`run_jobs`. ``threads``: each job's torch
+    threads (default: ``cpus_per_task``). Without ``address`` the run uses the cluster this
+    process initialised, else a local loopback-only instance (:func:`local_cluster`). A job that
+    fails is reported in its result; the others go on.
     """
-    jobs = list(jobs)
+    outputs = OutputOptions(
+        formats=tuple(dict.fromkeys(_names(formats))) or ("npy",),
+        depth=depth,
+        focal=focal if depth or ply else None,
+        baseline=baseline if depth or ply else None,
+        visualisations=tuple(dict.fromkeys(_names(viz))),
+        viz_max=viz_max if viz else None,
+        viz_fps=30.0 if viz_fps is None else viz_fps,
+        ply_frames=frozenset(int(index) for index in _names(ply)),
+    )
+    network = NetworkSettings(
+        iters=iters, window=window, overlap=overlap, schedule=schedule, carry_state=carry_state,
+        flow=flow, precision=precision, device=device,
+    )  # fmt: skip
+    prediction_jobs = []
     for job in jobs:
-        if not isinstance(job, Job):
+        if isinstance(job, PredictionJob):
+            prediction_jobs.append(job)
+        elif isinstance(job, Job):
+            prediction_jobs.append(
+                PredictionJob(
+                    job.left, job.right, job.out, os.fspath(checkpoint), outputs=outputs, network=network,
+                    resize=tuple(resize) if resize else None, existing=existing, threads=threads,
+                )  # fmt: skip
+            )
+        else:
             raise InputError(f"jobs must be bidastereo.distributed.Job objects, got a {type(job).__name__}")
-    if existing not in ("refuse", "overwrite", "resume"):
-        raise InputError(f"existing must be 'refuse', 'overwrite' or 'resume', got {existing!r}")
-    given: dict[str, object] = {
-        "format": _listed(formats), "depth": depth, "focal": focal, "baseline": baseline,
-        "viz": _listed(viz), "viz_max": viz_max, "viz_fps": viz_fps,
-        "ply": _listed(ply), "resize": "x".join(map(str, resize)) if resize else None,
-        "iters": iters, "window": window, "overlap": overlap, "schedule": schedule, "flow": flow,
-        "device": device, "overwrite": existing == "overwrite", "resume": existing == "resume",
-        "segment_frames": segment_frames, "ray_address": address, "cpus_per_task": cpus_per_task,
-        "gpus_per_task": gpus_per_task, "workers": workers, "max_retries": max_retries, "num_cpus": num_cpus,
-    }  # fmt: skip
-    argv = ["--checkpoint", os.fspath(checkpoint)]
-    for name, value in {**given, **options}.items():
-        flag = "--" + name.replace("_", "-")
-        if value is True:
-            argv.append(flag)
-        elif value is not None and value is not False:
-            argv += [flag, str(value)]
-    parser = _RaisingParser(prog="predict_many", add_help=False)
-    cli.add_prediction_options(parser)
-    cli.add_cluster_options(parser)
-    return run_jobs(jobs, parser.parse_args(argv), progress=progress)
+    cluster = ClusterOptions(
+        address=address, num_cpus=num_cpus, cpus_per_task=cpus_per_task, gpus_per_task=gpus_per_task,
+        workers=workers, segment_frames=segment_frames, max_retries=max_retries,
+    )  # fmt: skip
+    return run_jobs(prediction_jobs, cluster, progress=progress)
 
 
-def _listed(values: str | Iterable[object]) -> str | None:
-    """Values as the command line takes a list: ``"npy,pfm"`` (``None`` for none)."""
-    text = values if isinstance(values, str) else ",".join(map(str, values))
-    return text or None
-
-
-class _RaisingParser(argparse.ArgumentParser):
-    """The command line's parser, raising :class:`InputError` instead of exiting."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise InputError(f"predict_many: {message}")
+def _names(values: str | Iterable[object]) -> list[str]:
+    """A list given as ``"npy,pfm"`` or as a sequence of names."""
+    if isinstance(values, str):
+        return [name.strip() for name in values.split(",") if name.strip()]
+    return [str(value) for value in values]

@@ -11,12 +11,20 @@ checked (sha256 when the registry has one, then the caller's ``validate`` functi
 then renamed with :func:`os.replace`: an interrupted, truncated or invalid download never leaves
 a file under the final name, so a file found in the cache was complete when it was stored.
 
+The authors publish no checksums, so the SHA-256 of a checkpoint is recorded when it first
+enters the cache (downloaded, or placed there by hand), in ``<filename>.sha256`` next to it
+(``sha256sum`` format), and every later load checks the file against it: a cached file that
+changed since is downloaded again, and a download that differs from the recorded digest (the
+published file changed) is refused; delete the ``.sha256`` file to accept the new one. A
+registry entry's own ``sha256`` takes precedence over the record.
+
 Environment variables:
 
 ``BIDASTEREO_CACHE``
-    Folder of the downloaded checkpoints (default ``$XDG_CACHE_HOME/bidastereo``, else
-    ``~/.cache/bidastereo``). A file placed there by hand under a registry entry's
-    ``filename`` is used without any network access.
+    Folder of the downloaded checkpoints and their ``.sha256`` records (default
+    ``$XDG_CACHE_HOME/bidastereo``, else ``~/.cache/bidastereo``). A file placed there by hand
+    under a registry entry's ``filename`` is used without any network access (and its digest
+    recorded at that first use).
 ``BIDASTEREO_WEIGHTS_URL``
     Base URL of a mirror (or of a local test server): the checkpoint ``filename`` is fetched
     from ``$BIDASTEREO_WEIGHTS_URL/<filename>`` instead of the entry's ``url``. This is the only
@@ -67,9 +75,10 @@ class PretrainedWeights:
     A downloaded entry has a ``url`` and is cached under ``filename``. A packaged entry has
     ``url=None`` and ``packaged``, the name of its file in :data:`PACKAGED_CHECKPOINTS`.
     ``sha256`` is the hex digest to check downloads against. The authors publish none, so the
-    built-in entries leave it ``None``; their integrity is then checked by the ``validate``
-    function given to :func:`download_checkpoint` (the checkpoint schema validator), and a
-    truncated transfer is caught by comparing the bytes received with ``Content-Length``.
+    built-in entries leave it ``None``; their integrity is then checked against the digest
+    recorded at the first download (see the module's docstring), by the ``validate`` function
+    given to :func:`download_checkpoint` (the checkpoint schema validator), and a truncated
+    transfer is caught by comparing the bytes received with ``Content-Length``.
     ``num_parameters`` counts every value of the stored state dict.
     """
 
@@ -198,16 +207,42 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _check(path: Path, entry: PretrainedWeights, validate: Callable[[Path], None] | None) -> None:
-    """Raise ``DownloadError`` on a sha256 mismatch; ``validate``'s own errors propagate."""
-    if entry.sha256 is not None:
-        actual = _sha256(path)
-        if actual != entry.sha256.lower():
-            raise DownloadError(
-                f"checkpoint {entry.name!r} has sha256 {actual}, expected {entry.sha256}"
-            )
+def _record_path(checkpoint: Path) -> Path:
+    """Where the SHA-256 of a cached ``checkpoint`` is recorded: ``<name>.sha256`` next to it."""
+    return checkpoint.with_name(checkpoint.name + ".sha256")
+
+
+def _recorded_sha256(checkpoint: Path) -> str | None:
+    """The digest recorded for ``checkpoint`` (``None``: no record, or not a ``sha256sum`` line)."""
+    try:
+        fields = _record_path(checkpoint).read_text().split()
+    except (OSError, UnicodeDecodeError):
+        return None
+    digest = fields[0].lower() if fields else ""
+    if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+        logger.warning("ignoring the malformed sha256 record %s", _record_path(checkpoint))
+        return None
+    return digest
+
+
+def _record_sha256(checkpoint: Path, digest: str) -> None:
+    write_bytes_atomically(_record_path(checkpoint), f"{digest}  {checkpoint.name}\n".encode(), overwrite=True)
+
+
+def _check(
+    path: Path, entry: PretrainedWeights, validate: Callable[[Path], None] | None, target: Path, recorded: str | None
+) -> str:
+    """Return the sha256 of ``path`` (``target`` or its download); raise ``DownloadError`` when it
+    differs from the registry's digest or, without one, from ``recorded`` (``target``'s record);
+    ``validate``'s own errors propagate."""
+    actual = _sha256(path)
+    expected = entry.sha256.lower() if entry.sha256 is not None else recorded
+    if expected is not None and actual != expected:
+        source = "" if entry.sha256 is not None else f" (recorded when it entered the cache, in {_record_path(target)})"
+        raise DownloadError(f"checkpoint {entry.name!r} has sha256 {actual}, expected {expected}{source}")
     if validate is not None:
         validate(path)
+    return actual
 
 
 def _fetch(url: str, dest: Path, *, label: str, progress: bool, timeout: float) -> None:
@@ -244,14 +279,17 @@ def download_checkpoint(
     """Return the local path of the registered checkpoint ``name``, downloading it if needed.
 
     A file already in ``cache`` (default :func:`cache_dir`) that passes the checks is returned
-    without network access; one that fails them is downloaded again. ``validate(path)`` is
-    called on the downloaded file before it gets its final name; a ``CheckpointError`` from it
+    without network access; one that fails them is downloaded again. The checks are the
+    registry's sha256 or, without one, the sha256 recorded when the file entered the cache
+    (``<filename>.sha256`` next to it; recorded now if there is none yet), then ``validate(path)``, which is
+    also called on the downloaded file before it gets its final name; a ``CheckpointError`` from it
     is raised again naming the URL and the manual path, any other exception propagates
     unchanged. ``timeout`` is in seconds per socket operation.
 
     Raises ``CheckpointError`` for an unknown name, and ``DownloadError`` when the file cannot
-    be fetched or fails its sha256; the message names the URL and the path at which the file
-    can be placed by hand. No file is left under the final name, nor a temporary one, on error.
+    be fetched or fails its sha256 (a download that differs from the recorded digest included:
+    delete the record to accept a changed file); the message names the URL and the path at
+    which the file can be placed by hand. No file is left under the final name, nor a temporary one, on error.
     A packaged entry is not downloaded: it is :func:`packaged_checkpoint`'s file.
     """
     entry = _entry(name)
@@ -261,12 +299,15 @@ def download_checkpoint(
     target = folder / entry.filename
     url = _source_url(entry)
 
+    recorded = _recorded_sha256(target)
     if target.is_file():
         try:
-            _check(target, entry, validate)
+            digest = _check(target, entry, validate, target, recorded)
         except (CheckpointError, DownloadError) as err:
             logger.warning("cached checkpoint %s is invalid (%s); downloading again", target, err)
         else:
+            if recorded is None:  # placed by hand, or downloaded before digests were recorded
+                _record_sha256(target, digest)
             logger.debug("using cached checkpoint %s", target)
             return target
 
@@ -292,9 +333,13 @@ def download_checkpoint(
                 f"could not download checkpoint {name!r} from {url}: {err}; {manual}"
             ) from err
         try:
-            _check(temp, entry, validate)
+            digest = _check(temp, entry, validate, target, recorded)
         except DownloadError as err:
-            raise DownloadError(f"{err}; downloaded from {url}; {manual}") from err
+            accept = (
+                f"; if the published file changed, delete {_record_path(target)} to accept it"
+                if entry.sha256 is None else ""
+            )
+            raise DownloadError(f"{err}; downloaded from {url}{accept}; {manual}") from err
         except CheckpointError as err:
             raise CheckpointError(
                 f"the file downloaded from {url} for {name!r} is not a valid checkpoint: {err}; {manual}"
@@ -303,6 +348,8 @@ def download_checkpoint(
     except BaseException:
         temp.unlink(missing_ok=True)
         raise
+    if recorded is None:
+        _record_sha256(target, digest)
     return target
 
 

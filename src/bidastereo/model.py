@@ -8,13 +8,13 @@ Example::
 
 Settings a call leaves ``None`` take the checkpoint's recommendation (checkpoints trained by
 this library carry one, see :func:`bidastereo.weights.save_trained_weights`), else the
-defaults of :data:`DEFAULT_SETTINGS`; :func:`resolve_settings` is that rule.
+defaults of :data:`DEFAULT_SETTINGS`; :func:`resolve_settings` is that rule (both live in
+:mod:`bidastereo.settings`, which :mod:`bidastereo.weights` reads too, and are re-exported here).
 """
 
 from __future__ import annotations
 
 import logging
-import operator
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -31,93 +31,26 @@ from .inputs import known_length, stereo_pairs
 from .network import RAFT, BiDAStereoNet
 from .ops import Padding
 from .precision import check_precision
-from .schedule import Schedule, make_schedule
+from .schedule import Schedule
+from .settings import DEFAULT_SETTINGS, check_settings, resolve_settings
 from .streaming import WindowOptions, run_schedule
 from .typing import Disparity, DisparityVideo, FramePairs, Video
 from .weights import RAFT_PREFIX, TrainedMetadata, load_into, read_checkpoint_with_metadata, recommended_problems
 
+__all__ = [
+    "DEFAULT_SETTINGS",
+    "DisparityResult",
+    "ProgressCallback",
+    "StereoVideoModel",
+    "check_settings",
+    "default_device",
+    "resolve_device",
+    "resolve_settings",
+]
+
 logger = logging.getLogger(__name__)
 
 ProgressCallback = Callable[[int, "int | None"], None]
-
-#: The values of settings that neither the call nor the checkpoint gives. ``overlap``: None is
-#: ``max(1, window // 5)``. ``carry_state`` is off: independent windows, which is what the released
-#: and the compact checkpoints were trained for (docs/quality.md).
-DEFAULT_SETTINGS: Mapping[str, object] = {
-    "iters": 20, "window": 20, "overlap": None, "carry_state": False, "schedule": "stream",
-}
-
-
-def resolve_settings(
-    recommended: Mapping[str, object],
-    *,
-    iters: int | None = None,
-    window: int | None = None,
-    overlap: int | None = None,
-    carry_state: bool | None = None,
-    schedule: str | None = None,
-) -> dict[str, object]:
-    """The settings a call uses: each one given (not None), else recommended, else the default.
-
-    A recommendation is used only where it is valid with the call's other settings, so that a
-    caller's own ``window`` or ``schedule`` never meets an error about a value they did not give:
-    the recommended ``overlap`` only with ``"stream"`` and when it is smaller than the window;
-    ``carry_state=True`` only with ``"stream"``; the recommended ``window`` with ``"official"``
-    only when it is even (the authors' ``kernel_size``). Values are not validated here.
-    """
-
-    def chosen(name: str, given: object) -> object:
-        if given is not None:
-            return given
-        value = recommended.get(name)
-        return DEFAULT_SETTINGS[name] if value is None else value
-
-    def is_integer(value: object) -> bool:
-        return isinstance(value, int) and not isinstance(value, bool)
-
-    schedule = chosen("schedule", schedule)
-    if window is None:
-        window = chosen("window", None)
-        if schedule == "official" and is_integer(window) and (window < 2 or window % 2):
-            window = DEFAULT_SETTINGS["window"]
-    stream = schedule == "stream"
-    if overlap is None and stream:
-        suggested = recommended.get("overlap")
-        if is_integer(suggested) and is_integer(window) and suggested < window:
-            overlap = suggested
-    if carry_state is None and stream:
-        carry_state = recommended.get("carry_state")
-    return {
-        "iters": chosen("iters", iters), "window": window, "overlap": overlap,
-        "carry_state": False if carry_state is None else carry_state,
-        "schedule": schedule,
-    }
-
-
-def check_settings(
-    *, iters: object, window: object, overlap: object, carry_state: object, schedule: object
-) -> tuple[int, Schedule, bool]:
-    """Check inference settings together; return ``(iters, schedule, carry_state)``.
-
-    One :class:`InputError` for the first bad value: ``iters`` an even integer >= 2,
-    ``carry_state`` True, False or None (off), ``schedule``/``window``/``overlap`` as
-    :func:`~bidastereo.schedule.make_schedule` takes them, and ``carry_state=True`` only with
-    ``"stream"``. Calls and checkpoints' recommendations are checked by this one function.
-    """
-    given = iters
-    try:
-        iters = operator.index(iters) if not isinstance(iters, bool) else None
-    except TypeError:
-        iters = None
-    if iters is None or iters < 2 or iters % 2:
-        raise InputError(f"iters must be an even integer >= 2, got {given!r} (half of them run at 1/16 and 1/8)")
-    if carry_state is not None and not isinstance(carry_state, bool):
-        raise InputError(f"carry_state must be True, False or None, got {carry_state!r}")
-    plan = make_schedule(schedule, window, overlap)
-    if carry_state and plan.name != "stream":
-        raise InputError("carry_state=True needs schedule='stream': the official schedule's windows are independent")
-    return iters, plan, bool(carry_state)
-
 
 @dataclass(frozen=True)
 class DisparityResult:
@@ -316,6 +249,8 @@ class StereoVideoModel:
         flow: str | FlowBackend | None = None,
         precision: str = "fp32",
         progress: bool | ProgressCallback | None = None,
+        motion_states: Mapping[int, Mapping[int, Tensor]] | None = None,
+        on_motion_states: Callable[[int, Mapping[int, Tensor]], None] | None = None,
     ) -> Iterator[tuple[int, Disparity]]:
         """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
 
@@ -327,9 +262,15 @@ class StereoVideoModel:
         by up to ``schedule.latency`` frames (bidirectional alignment needs future frames).
         Settings are checked before any frame is read; see :meth:`predict` for their meaning
         and defaults (those left ``None`` take the checkpoint's recommendation).
+
+        With ``carry_state``, ``on_motion_states(start, states)`` is called before each window
+        that starts from carried motion states, with its first frame and ``{frame: [1, state,
+        h/16, w/16] tensor}``; ``motion_states`` gives such states by a window's first frame,
+        and they replace the carried ones when that window runs. Together they restart a
+        carrying run exactly in its middle (:func:`bidastereo.jobs.run_prediction` does).
         """
         plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow, precision)
-        return self._stream(left, right, plan, options, backend, progress)
+        return self._stream(left, right, plan, options, backend, progress, motion_states, on_motion_states)
 
     def _stream(
         self,
@@ -339,6 +280,8 @@ class StereoVideoModel:
         options: WindowOptions,
         backend: FlowBackend,
         progress: bool | ProgressCallback | None,
+        motion_states: Mapping[int, Mapping[int, Tensor]] | None = None,
+        on_motion_states: Callable[[int, Mapping[int, Tensor]], None] | None = None,
     ) -> Iterator[tuple[int, Disparity]]:
         pairs = stereo_pairs(left, right)
         total = known_length(left)
@@ -351,7 +294,10 @@ class StereoVideoModel:
 
         try:
             for done, (index, disparity) in enumerate(
-                run_schedule(pairs, plan, self.network, backend, self.device, options, padding_for), start=1
+                run_schedule(
+                    pairs, plan, self.network, backend, self.device, options, padding_for, motion_states, on_motion_states
+                ),
+                start=1,
             ):
                 yield index, disparity
                 report(done)
@@ -388,8 +334,9 @@ class StereoVideoModel:
         * ``schedule``: ``"stream"`` (overlapping windows, shared work; the default) or
           ``"official"`` (the authors' windowing exactly, ``window`` being their ``kernel_size``).
         * ``flow``: a backend name or instance for this call (default: the model's).
-        * ``precision``: ``"fp32"`` (the exact function, default), ``"bf16"`` (CPU and CUDA, about
-          twice as fast on CPUs with AVX-512 BF16) or ``"fp16"`` (CUDA, MPS): the convolutions and
+        * ``precision``: ``"fp32"`` (the exact function, default), ``"bf16"`` (CPU and CUDA; 2.1x
+          the frames/s of fp32 measured on an AMD EPYC with AVX-512 BF16 and no AMX, a gain that
+          depends on the CPU) or ``"fp16"`` (CUDA, MPS): the convolutions and
           correlation products run in that type, coordinates and accumulators in float32, and
           the output is float32 either way (docs/precision.md).
         * ``progress``: ``True`` for a tqdm bar, or a callable ``(frames_done, total_or_None)``.

@@ -15,8 +15,9 @@ Layout of the output folder (``NAME``: the left frame's stem for image folders,
 Every file is written under a temporary name and renamed once complete (the writers of
 :mod:`bidastereo.io` do this), so an interrupted run leaves only complete files under these
 names. Existing files are refused, replaced (``overwrite``) or kept (``resume``): a resumed run
-recomputes every frame and writes only the files that are missing, which is exact because the
-recorded settings must match (see ``docs/cli.md``).
+writes only the files that are missing, from where the earlier run stopped
+(:mod:`bidastereo.jobs`), which is exact because the recorded settings must match (see
+``docs/cli.md``).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ window is independent, as in the authors' procedure.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 
 import torch
@@ -33,14 +33,27 @@ class WindowOptions:
     frames_per_batch: int = 8  # frames encoded together by the feature network
 
 
+#: ``(first frame of a window, {frame: motion state [1, state, h16, w16]})``: the states a window starts from.
+MotionStateCallback = Callable[[int, Mapping[int, Tensor]], None]
+
+
 class _WindowRunner:
     """Runs one window at a time, keeping the caches that the next window can reuse."""
 
     def __init__(
-        self, network: BiDAStereoNet, flow: FlowBackend, device: torch.device, padding: Padding, options: WindowOptions
+        self,
+        network: BiDAStereoNet,
+        flow: FlowBackend,
+        device: torch.device,
+        padding: Padding,
+        options: WindowOptions,
+        motion_states: Mapping[int, Mapping[int, Tensor]] | None = None,
+        on_motion_states: MotionStateCallback | None = None,
     ) -> None:
         self.network, self.flow, self.device = network, flow, device
         self.padding, self.options = padding, options
+        self.motion_states = dict(motion_states or {})  # window start -> {frame: state}, replacing the carried ones
+        self.on_motion_states = on_motion_states
         self.images: dict[int, tuple[Tensor, Tensor]] = {}  # frame -> padded (left, right), CPU
         self.features: dict[int, tuple[Tensor, Tensor]] = {}  # frame -> (left, right) [1, C, h4, w4]
         self.flows: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}  # (frame, next frame) -> (forward, backward)
@@ -109,8 +122,15 @@ class _WindowRunner:
 
     def _initial_state(self, frames: tuple[int, ...], size: torch.Size) -> Tensor | None:
         """Carried states for the frames that have one, the learned initial state for the rest."""
-        if not self.options.carry_state or not any(f in self.states for f in frames):
+        if not self.options.carry_state:
             return None
+        for frame, state in self.motion_states.pop(frames[0], {}).items():
+            self.states[frame] = state.to(self.device)
+        carried = {f: self.states[f] for f in dict.fromkeys(frames) if f in self.states}
+        if not carried:
+            return None
+        if self.on_motion_states is not None:
+            self.on_motion_states(frames[0], carried)
         height, width = size[0] // 4, size[1] // 4
         fresh = self.network.initial_motion_state(1, height, width)
         return torch.cat([self.states.get(f, fresh) for f in frames])
@@ -124,11 +144,17 @@ def run_schedule(
     device: torch.device,
     options: WindowOptions,
     padding_for: Callable[[int, int], Padding],
+    motion_states: Mapping[int, Mapping[int, Tensor]] | None = None,
+    on_motion_states: MotionStateCallback | None = None,
 ) -> Iterator[tuple[int, Tensor]]:
     """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
 
     ``pairs`` yields checked ``(left, right)`` float32 ``[3, H, W]`` frames; ``padding_for``
     gives the padding for the frames' size. Holds the frames of about one window at a time.
+    With ``carry_state``: ``on_motion_states(start, states)`` is called before each window
+    that starts from carried states, with the window's first frame and ``{frame: state}``;
+    ``motion_states`` maps a window's first frame to such states, which replace the carried
+    ones when that window runs (an exact restart of a run from its stored states).
     """
     flow.reset()  # nothing of an earlier (perhaps abandoned) stream carries over
     runner: _WindowRunner | None = None
@@ -141,7 +167,9 @@ def run_schedule(
                 total = read
                 break
             if runner is None:
-                runner = _WindowRunner(network, flow, device, padding_for(*pair[0].shape[-2:]), options)
+                runner = _WindowRunner(
+                    network, flow, device, padding_for(*pair[0].shape[-2:]), options, motion_states, on_motion_states
+                )
             runner.add_frame(read, *pair)
             read += 1
         current = schedule.window(index, total)

@@ -50,6 +50,12 @@ class SceneOptions:
     photometric: bool = True  # per-view gain, bias and gamma, per-frame flicker
     noise: float = 2.0  # std of the per-frame Gaussian sensor noise, grey levels
     textureless: float = 0.15  # probability that a layer is (almost) untextured
+    # Texture edges that are not depth edges: dead leaves, text, posters and shadows inside one
+    # surface (off by default, so that the clips of 0.2.0's seeds stay as they were).
+    rich_textures: bool = False
+    # Depth edges that are not colour edges: probability that an object wears a piece of the
+    # background's texture (the same colours and statistics as what it occludes).
+    shared_texture: float = 0.0
 
     def __post_init__(self) -> None:
         if self.height < 8 or self.width < 8:
@@ -61,8 +67,20 @@ class SceneOptions:
             raise InputError(f"disparity_range must be (low, high) with 0 < low < high, got {self.disparity_range}")
         if not 0 <= self.max_slant < 0.5:
             raise InputError(f"max_slant must be in [0, 0.5), got {self.max_slant}")
+        if not 0 <= self.shared_texture <= 1:
+            raise InputError(f"shared_texture must be a probability in [0, 1], got {self.shared_texture}")
         if not 0 <= self.objects[0] <= self.objects[1]:
             raise InputError(f"objects must be (fewest, most) with 0 <= fewest <= most, got {self.objects}")
+
+
+#: The README's quick-start clip is ``generate_clip(0, QUICK_START)`` (what ``bidastereo synth``
+#: writes by default): 0.2.0's default options, spelled out so that it stays a fixed test case
+#: (``benchmarks/quality.py``) whatever later defaults become.
+QUICK_START = SceneOptions(
+    height=256, width=320, frames=20, objects=(2, 6), disparity_range=(1.0, 48.0), max_slant=0.12, max_speed=4.0,
+    max_depth_speed=0.6, camera_motion=True, photometric=True, noise=2.0, textureless=0.15,
+    rich_textures=False, shared_texture=0.0,
+)
 
 
 @dataclass(frozen=True)
@@ -191,7 +209,11 @@ def _make_scene(rng: np.random.Generator, options: SceneOptions) -> list[_Layer]
         side = int(rng.uniform(0.15, 0.5) * min(height, width) * 2) + 8
         offset = float(rng.uniform(bg_offset, high))
         centre = rng.uniform([0, 0], [width, height])
-        texture = _texture(rng, side, side, options)
+        if options.shared_texture and rng.random() < options.shared_texture:
+            y, x = rng.integers(0, bg_h - side + 1), rng.integers(0, bg_w - side + 1)
+            texture = background[y : y + side, x : x + side].copy()
+        else:
+            texture = _texture(rng, side, side, options)
         layers.append(layer(offset, _shape_mask(rng, side), texture, centre, side / math.sqrt(2), False))
     return layers
 
@@ -224,6 +246,8 @@ def _texture(rng: np.random.Generator, height: int, width: int, options: SceneOp
     """An RGB texture ``[height, width, 3]`` float32 in [0, 255] of a randomly chosen kind."""
     if rng.random() < options.textureless:
         texture = _flat(rng, height, width)
+    elif options.rich_textures:
+        texture = _rich_texture(rng, height, width)
     else:
         kind = rng.choice(4, p=[0.4, 0.25, 0.2, 0.15])
         maker = (_noise_texture, _shapes_texture, _stripes_texture, _checker_texture)[kind]
@@ -298,6 +322,58 @@ def _checker_texture(rng: np.random.Generator, height: int, width: int) -> np.nd
     values = ((xs // cell + ys // cell) % 2).astype(np.float32)
     values = 0.8 * values + 0.2 * _value_noise(rng, height, width, 2, 4.0)
     return _palette(rng, values, 2)
+
+
+def _rich_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """A texture with edges inside the surface: a base of any kind (dead leaves and text
+    included), then posters (patches of another texture) and shadows (darkened polygons)."""
+    makers = (_noise_texture, _shapes_texture, _stripes_texture, _checker_texture, _dead_leaves_texture, _text_texture)
+    texture = makers[rng.choice(len(makers), p=[0.25, 0.15, 0.1, 0.1, 0.25, 0.15])](rng, height, width)
+    for _ in range(int(rng.integers(0, 3))):  # posters, tiles, labels: another texture inside this one
+        patch = makers[int(rng.integers(len(makers)))](rng, height, width)
+        mask = _shape_mask(rng, max(height, width))[:height, :width].astype(bool)
+        shift = rng.integers(-max(height, width) // 3, max(height, width) // 3 + 1, size=2)
+        mask = np.roll(mask, tuple(int(v) for v in shift), axis=(0, 1))
+        texture[mask] = patch[mask]
+    if rng.random() < 0.4:  # a cast shadow: darker, with a soft or a hard edge
+        mask = np.roll(_shape_mask(rng, max(height, width))[:height, :width], int(rng.integers(0, width)), axis=1)
+        soft = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), float(rng.uniform(0.5, 6.0)))
+        texture = texture * (1 - float(rng.uniform(0.3, 0.7)) * soft[..., None])
+    return texture.astype(np.float32)
+
+
+def _dead_leaves_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """Occluding discs and squares with power-law sizes: edges at every scale, like natural images."""
+    image = np.empty((height, width, 3), np.float32)
+    image[:] = rng.uniform(0, 255, 3)
+    base = rng.uniform(0, 255, 3)
+    spread = rng.uniform(30, 160)  # how far leaf colours stray from the surface's own colour
+    smallest, largest = 2.0, max(4.0, min(height, width) / 3)
+    for _ in range(int(min(3000, 6 * height * width / (smallest * largest)))):
+        radius = smallest * (largest / smallest) ** rng.random()  # log-uniform: scale-invariant
+        colour = tuple(float(c) for c in np.clip(base + rng.normal(0, spread, 3), 0, 255))
+        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
+        if rng.random() < 0.6:
+            cv2.circle(image, (x, y), int(radius), colour, -1, cv2.LINE_AA)
+        else:
+            r = int(radius)
+            cv2.rectangle(image, (x - r, y - r), (x + r, y + r), colour, -1, cv2.LINE_AA)
+    return image
+
+
+def _text_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """Lines of random characters (signs, pages, labels) on a plain or noisy ground."""
+    ground = _noise_texture(rng, height, width) if rng.random() < 0.3 else np.full((height, width, 3), rng.uniform(0, 255, 3))
+    image = np.ascontiguousarray(np.clip(ground, 0, 255).astype(np.uint8))  # putText draws on 8-bit images only
+    ink = tuple(float(c) for c in rng.uniform(0, 255, 3))
+    scale = float(rng.uniform(0.3, 1.5))
+    step = max(6, int(26 * scale))
+    letters = np.array(list("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789 "))
+    for y in range(step, height + step, step):
+        line = "".join(rng.choice(letters, size=max(1, width // max(4, int(12 * scale)))))
+        font = int(rng.choice([cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_PLAIN]))
+        cv2.putText(image, line, (int(rng.integers(-step, 4)), y), font, scale, ink, int(rng.integers(1, 3)), cv2.LINE_AA)
+    return image.astype(np.float32)
 
 
 def _flat(rng: np.random.Generator, height: int, width: int) -> np.ndarray:

@@ -19,13 +19,14 @@ what ``carry_state=True`` gives it at inference.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import get_args
 
@@ -35,10 +36,12 @@ from torch import Tensor
 
 from .config import BiDAStereoConfig
 from .errors import CheckpointError, InputError
+from .augmentation import AugmentOptions, augment_views, crop_clip, render_size
 from .flow import FlowBackend, create_flow_backend
 from .flow.base import check_flow_output
 from .io.atomic import AtomicFile, write_bytes_atomically
 from .io.ground_truth import DisparityFormat
+from .machine import describe_machine
 from .network import BiDAStereoNet
 from .precision import PRECISIONS, autocast
 from .synthetic import SceneOptions, generate_clip
@@ -56,6 +59,11 @@ CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "train.log"
 RECIPE_NAME = "recipe.json"
 BEST_NAME = "best.pt"
+
+
+def _tuples(options: dict) -> dict:
+    """JSON lists (a recipe read back from recipe.json) as the tuples the option dataclasses hold."""
+    return {name: tuple(value) if isinstance(value, list) else value for name, value in options.items()}
 
 
 @dataclass(frozen=True)
@@ -83,6 +91,7 @@ class Recipe:
     data: str = "synthetic"  # "synthetic" or a folder of sequences with ground truth (FolderClips)
     data_format: str = "npy"  # disparity files of folder data: npy, png16, pfm or sintel
     scene: dict = field(default_factory=dict)  # SceneOptions overrides for synthetic data
+    augment: dict = field(default_factory=dict)  # AugmentOptions of the training clips (none by default)
     validation_clips: int = 8
     validate_every: int = 250
     checkpoint_every: int = 50
@@ -110,6 +119,13 @@ class Recipe:
         unknown = set(self.scene) - set(SceneOptions.__dataclass_fields__)
         if unknown:
             raise InputError(f"unknown scene options {sorted(unknown)}; known: {sorted(SceneOptions.__dataclass_fields__)}")
+        unknown = set(self.augment) - set(AugmentOptions.__dataclass_fields__)
+        if unknown:
+            raise InputError(f"unknown augment options {sorted(unknown)}; known: {sorted(AugmentOptions.__dataclass_fields__)}")
+        self.augment_options()  # invalid values fail now
+
+    def augment_options(self) -> AugmentOptions:
+        return AugmentOptions(**_tuples(self.augment))
 
     @property
     def clip_frames(self) -> int:
@@ -128,16 +144,30 @@ class Recipe:
             raise InputError(f"recipe config {self.config!r} is neither 'compact', 'official' nor a readable config JSON: {error}") from None
 
 
-#: Stage 1 of the shipped ``bidastereo-compact`` checkpoint: ``bidastereo train runs/compact``.
+#: 0.2.0's ``bidastereo-compact`` (its only stage), from scratch: ``bidastereo train runs/compact``.
 COMPACT_RECIPE = Recipe(config="compact", steps=1500, frames=5, height=128, width=160, iters=6, learning_rate=3e-4)
-#: Stage 2: stream training from stage 1's weights,
+#: Stream training from a finished ``runs/compact`` (not run for any shipped checkpoint yet),
 #: ``bidastereo train runs/compact-stream --recipe compact-stream``.
 COMPACT_STREAM_RECIPE = Recipe(
     config="compact", steps=300, frames=5, height=128, width=160, iters=6, learning_rate=1e-4, warmup=0.1,
     stream_training=True, overlap=2, seed=500_000, init="runs/compact",
 )
+#: Fine-tuning of 0.2.0's ``bidastereo-compact`` on data built to generalize: textures with edges
+#: inside surfaces, objects wearing the background's texture, disparities up to 56 px at 160 px
+#: wide, scenes rendered up to twice the crop size, and asymmetric camera augmentations.
+#: ``bidastereo train runs/compact-general --recipe compact-general`` (docs/training.md).
+COMPACT_GENERAL_RECIPE = Recipe(
+    config="compact", steps=500, batch_size=2, frames=5, height=128, width=160, iters=6, learning_rate=2e-4,
+    warmup=0.05, precision="fp32", seed=100_000, init="runs/compact-0.2.0.safetensors", checkpoint_every=25,
+    validate_every=100,
+    scene={"rich_textures": True, "shared_texture": 0.3, "disparity_range": (1.0, 56.0), "textureless": 0.1},
+    augment={"render_scale": (1.0, 2.0), "blur": 0.3, "noise": 0.3, "jpeg": 0.3, "max_vertical": 1.0, "eraser": 0.3},
+)
 #: The named recipes of ``bidastereo train --recipe``.
-RECIPES = {"compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "default": Recipe()}
+RECIPES = {
+    "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
+    "default": Recipe(),
+}
 
 
 @dataclass(frozen=True)
@@ -152,17 +182,30 @@ class Batch:
 
 # ----------------------------------------------------------------------------- data
 class SyntheticClips:
-    """Procedural clips: clip ``k`` of step ``s`` is seed ``recipe.seed + s * batch + k``."""
+    """Procedural clips: clip ``k`` of step ``s`` is seed ``recipe.seed + s * batch + k``, rendered
+    (at a random larger size, then cropped, if the recipe says so) and augmented by a generator
+    seeded with ``(recipe.seed, s, k)``."""
 
     def __init__(self, recipe: Recipe) -> None:
         self.recipe = recipe
         self.options = _scene_options(recipe, recipe.clip_frames)
+        self.augment = recipe.augment_options()
         if recipe.seed + recipe.steps * recipe.batch_size >= HELD_OUT_SEEDS:
             raise InputError(f"training seeds would reach the held-out seeds ({HELD_OUT_SEEDS} and above)")
 
     def batch(self, step: int) -> Batch:
-        seeds = [self.recipe.seed + step * self.recipe.batch_size + k for k in range(self.recipe.batch_size)]
-        return clips_to_batch([generate_clip(seed, self.options) for seed in seeds], self.recipe.max_disparity)
+        return clips_to_batch([self.clip(step, k) for k in range(self.recipe.batch_size)], self.recipe.max_disparity)
+
+    def clip(self, step: int, k: int):
+        """Clip ``k`` of step ``step``."""
+        seed = self.recipe.seed + step * self.recipe.batch_size + k
+        rng = np.random.default_rng([self.recipe.seed, step, k])
+        height, width = self.recipe.height, self.recipe.width
+        rendered_height, rendered_width = render_size(self.augment, height, width, rng)
+        clip = generate_clip(seed, replace(self.options, height=rendered_height, width=rendered_width))
+        left, right, disparity = crop_clip(clip.left, clip.right, clip.disparity, height, width, rng)
+        left, right = augment_views(left, right, self.augment, rng)
+        return _Crop(left, right, disparity)
 
 
 def validation_batches(recipe: Recipe) -> list[Batch]:
@@ -175,9 +218,8 @@ def validation_batches(recipe: Recipe) -> list[Batch]:
 
 
 def _scene_options(recipe: Recipe, frames: int) -> SceneOptions:
-    """The recipe's scene at its crop size; JSON lists in ``recipe.scene`` become SceneOptions' tuples."""
-    scene = {name: tuple(value) if isinstance(value, list) else value for name, value in recipe.scene.items()}
-    return SceneOptions(height=recipe.height, width=recipe.width, frames=frames, **scene)
+    """The recipe's scene at its crop size."""
+    return SceneOptions(height=recipe.height, width=recipe.width, frames=frames, **_tuples(recipe.scene))
 
 
 def clips_to_batch(clips: Sequence, max_disparity: float) -> Batch:
@@ -202,6 +244,7 @@ class FolderClips:
         from .io import open_stereo, read_disparity
 
         self.recipe = recipe
+        self.augment = recipe.augment_options()
         root = Path(root)
         folders = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
         if (root / "left").is_dir():
@@ -242,7 +285,8 @@ class FolderClips:
             y = int(rng.integers(0, left.shape[1] - self.recipe.height + 1))
             x = int(rng.integers(0, left.shape[2] - self.recipe.width + 1))
             window = (slice(t, t + self.recipe.clip_frames), slice(y, y + self.recipe.height), slice(x, x + self.recipe.width))
-            clips.append(_Crop(left[window], right[window], disparity[window]))
+            views = augment_views(left[window], right[window], self.augment, rng)
+            clips.append(_Crop(*views, disparity[window]))
         return clips_to_batch(clips, self.recipe.max_disparity)
 
 
@@ -538,10 +582,18 @@ class Trainer:
 
 
 def _truncate_log(path: Path, step: int) -> None:
-    """Drop log records of steps after ``step`` (done after the last checkpoint, so about to be redone)."""
+    """Drop log records of steps after ``step`` (done after the last checkpoint, so about to be
+    redone), and any line a kill cut short."""
     if not path.exists():
         return
-    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:  # a line cut short by a kill during its write
+            continue
+        if record.get("step", 0) <= step:
+            kept.append(line)
     write_bytes_atomically(path, "".join(line + "\n" for line in kept).encode(), overwrite=True)
 
 
@@ -559,8 +611,18 @@ def _comparable(recipe: Recipe) -> dict:
 
 
 def _earlier_stages(recipe: Recipe) -> dict:
-    """The recipe and training time of the run this one started from (``init`` a run folder)."""
-    if not recipe.init or not Path(recipe.init).is_dir():
+    """What this run started from: a run folder's recipe and training time, or a file's SHA-256
+    and the provenance recorded in its metadata (a checkpoint trained by this library)."""
+    if not recipe.init:
+        return {}
+    if Path(recipe.init).is_file():
+        from .weights import read_trained_metadata
+
+        digest = hashlib.sha256(Path(recipe.init).read_bytes()).hexdigest()
+        trained = read_trained_metadata(recipe.init)  # None for weights not trained here: the hash says which
+        earlier = trained.metadata if trained is not None else None
+        return {"init_file": {"path": recipe.init, "sha256": digest, "metadata": earlier}}
+    if not Path(recipe.init).is_dir():
         return {}
     saved = _finished_run(recipe.init)
     return {"init_run": {"recipe": saved["recipe"], "steps_done": saved["step"], "training_seconds": round(saved.get("elapsed_seconds", 0))}}
@@ -624,6 +686,7 @@ def export_weights(
         "training_seconds": round(state.elapsed_seconds),
         "device": str(trainer.device),
         "torch": torch.__version__,
+        "machine": describe_machine(),
         "data": "bidastereo.synthetic procedural clips" if recipe.data == "synthetic" else f"folder {recipe.data}",
         "best_validation_epe": state.best_validation_epe,
         **_earlier_stages(recipe),

@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from .config import BiDAStereoConfig
 from .errors import CheckpointError, InputError
 from .io.atomic import check_output_path, write_bytes_atomically
+from .settings import DEFAULT_SETTINGS, check_settings
 
 if TYPE_CHECKING:
     from .network import BiDAStereoNet
@@ -186,11 +187,9 @@ def recommended_problems(recommended: Mapping[str, object]) -> list[str]:
     key, and the first bad value.
 
     Keys must be among :data:`RECOMMENDED_KEYS`; the values, with the library's defaults for
-    those left out, must pass :func:`bidastereo.model.check_settings`, the check of a call's
+    those left out, must pass :func:`bidastereo.settings.check_settings`, the check of a call's
     own settings.
     """
-    from .model import DEFAULT_SETTINGS, check_settings
-
     if not isinstance(recommended, Mapping):
         return [f"recommended settings must be a mapping, got {type(recommended).__name__}"]
     allowed = ", ".join(RECOMMENDED_KEYS)

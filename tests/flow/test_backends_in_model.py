@@ -74,10 +74,19 @@ def test_raft_needs_checkpoint_weights():
 def test_a_third_party_backend_can_register_a_name(monkeypatch):
     from bidastereo.flow import base
 
-    monkeypatch.setitem(base._REGISTRY, "zero", lambda **_: Broken("none"))
-    assert "zero" in registered_flow_backends()
+    monkeypatch.setattr(base, "_REGISTRY", dict(base._REGISTRY))  # the registration ends with the test
+    built = []
+
+    def factory(**options):
+        built.append(sorted(options))
+        return Broken("none")
+
+    register_flow_backend("zero", factory)
+    assert registered_flow_backends() == ["dis", "raft", "zero"]
     left, right = random_clip(3)
-    assert torch.isfinite(tiny_model().predict(left, right, iters=2, flow="zero").disparity).all()
+    result = tiny_model().predict(left, right, iters=2, flow="zero")
+    assert torch.isfinite(result.disparity).all() and result.settings["flow"] == "broken-none"  # the backend ran
+    assert built == [["device", "raft"]]  # the model built it once, with what the docstring promises
     with pytest.raises(FlowBackendError, match="non-empty string"):
         register_flow_backend("", lambda **_: None)
 

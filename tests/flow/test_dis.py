@@ -14,7 +14,11 @@ from bidastereo.flow.dis import DISFlow
 
 HEIGHT, WIDTH = 128, 160
 MARGIN = 4  # 1/4-resolution pixels left out at each border (16 full-resolution pixels)
-MAX_MEAN_EPE = 0.25  # 1/4-resolution pixels, i.e. one full-resolution pixel
+# Mean end-point errors allowed, in 1/4-resolution pixels: about three times those measured (DIS
+# "medium", OpenCV's, on an Intel Xeon Skylake; it is deterministic). A zero flow scores 0.36 to
+# 0.91 on these shifts, so a bound near it would pass a backend that computes nothing.
+MAX_MEAN_EPE = {1.0: 0.04, 0.5: 0.15}  # translations, by working scale: measured at most 0.013 and 0.054
+MAX_MEAN_EPE_TWO_LAYERS = 0.2  # measured 0.085 (backward) and 0.070 (forward): motion boundaries
 
 
 def textured_image(seed: int, height: int = HEIGHT, width: int = WIDTH) -> np.ndarray:
@@ -76,8 +80,8 @@ def test_translation_is_recovered_in_both_directions(shift: tuple[float, float],
     image = textured_image(seed=1)
     frames = as_frames(image, shifted(image, *shift))
     forward, backward = DISFlow(working_scale=working_scale).compute(frames, [0])
-    assert mean_end_point_error(backward[0], quarter(constant_flow(*shift))) < MAX_MEAN_EPE
-    assert mean_end_point_error(forward[0], quarter(constant_flow(-shift[0], -shift[1]))) < MAX_MEAN_EPE
+    assert mean_end_point_error(backward[0], quarter(constant_flow(*shift))) < MAX_MEAN_EPE[working_scale]
+    assert mean_end_point_error(forward[0], quarter(constant_flow(-shift[0], -shift[1]))) < MAX_MEAN_EPE[working_scale]
 
 
 def test_two_layer_scene_is_recovered_in_both_directions() -> None:
@@ -101,8 +105,8 @@ def test_two_layer_scene_is_recovered_in_both_directions() -> None:
 
     forward, backward = DISFlow().compute(as_frames(first, second), [0])
 
-    assert mean_end_point_error(backward[0], quarter(truth_backward)) < MAX_MEAN_EPE
-    assert mean_end_point_error(forward[0], quarter(truth_forward)) < MAX_MEAN_EPE
+    assert mean_end_point_error(backward[0], quarter(truth_backward)) < MAX_MEAN_EPE_TWO_LAYERS
+    assert mean_end_point_error(forward[0], quarter(truth_forward)) < MAX_MEAN_EPE_TWO_LAYERS
 
 
 def test_output_satisfies_the_contract() -> None:

@@ -56,9 +56,34 @@ def test_triple_frame_correlation(coarse_scale, golden_forward, call, window):
     assert_close(corr, golden_forward[f"{call}.corr"])
 
 
-def test_disparity_input_has_zero_y(golden_forward):
-    """The update block sees the disparity with its y component zeroed (spec section 4)."""
-    assert golden_forward["update1_1_16.flow_in"][:, 1].abs().max() == 0
+@pytest.fixture(scope="module")
+def update_calls(networks, golden_forward):
+    """The arguments and results of the package's first two update calls (1/16) in ``refine``."""
+    network, _ = networks
+    g = golden_forward
+    calls = []
+    original = network.update_block.forward
+
+    def spy(hidden, context, corr, disparity, *rest):
+        result = original(hidden, context, corr, disparity, *rest)
+        calls.append({"net_in": hidden, "corr": corr, "flow_in": disparity, "net_out": result[0]})
+        return result
+
+    network.update_block.forward = spy
+    try:
+        with torch.inference_mode():
+            network.refine(g["fmap_left"], g["fmap_right"], g["flow_forward"], g["flow_backward"], 4, 4)
+    finally:
+        del network.update_block.forward
+    return calls[:2]
+
+
+def test_disparity_input_has_zero_y(update_calls, golden_forward):
+    """The package's update block sees the disparity with its y component zeroed (spec section 4),
+    as the authors' did."""
+    for index, call in enumerate(update_calls):
+        assert call["flow_in"][:, 1].abs().max() == 0, f"call {index}"
+        assert_close(call["flow_in"], golden_forward[f"update{index}_1_16.flow_in"])
 
 
 @pytest.mark.parametrize("call, previous", [("update0_1_16", None), ("update1_1_16", "update0_1_16")])
@@ -77,9 +102,13 @@ def test_update_module(networks, coarse_scale, golden_forward, call, previous):
     assert_close(new_state, g[f"{call}.mhs_out"])
 
 
-def test_update_input_of_the_first_call_is_the_pooled_context(coarse_scale, golden_forward):
+def test_update_input_of_the_first_call_is_the_pooled_context(coarse_scale, update_calls, golden_forward):
+    """The first call starts from the pooled context; each next call from the previous one's output."""
     assert_close(coarse_scale.hidden, golden_forward["update0_1_16.net_in"])
-    assert_close(golden_forward["update1_1_16.net_in"], golden_forward["update0_1_16.net_out"], 0)
+    first, second = update_calls
+    assert_close(first["net_in"], golden_forward["update0_1_16.net_in"])
+    assert_close(second["net_in"], first["net_out"], 0)
+    assert_close(second["net_in"], golden_forward["update1_1_16.net_in"])
 
 
 @torch.inference_mode()
