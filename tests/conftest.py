@@ -22,6 +22,7 @@ if TYPECHECK and any(name == "bidastereo" or name.startswith("bidastereo.") for 
     raise pytest.UsageError("BIDASTEREO_TYPECHECK=1, but bidastereo was imported before tests/conftest.py")
 import bidastereo  # noqa: E402,F401  (the package installs the checker itself when the variable is set)
 import torch  # noqa: E402
+from requirements import skip_unless_required  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 
 DEFAULT_REFERENCE_DIR = Path(__file__).resolve().parents[2] / "shared" / "reference"
@@ -52,10 +53,7 @@ def reference_path() -> Path:
 def reference_dir() -> Path:
     path = reference_path()
     if not (path / "weights.safetensors").is_file():
-        message = f"reference fixtures not found at {path} (set BIDASTEREO_REFERENCE_DIR)"
-        if os.environ.get("BIDASTEREO_REQUIRE_REFERENCE") == "1":
-            pytest.fail(message + "; BIDASTEREO_REQUIRE_REFERENCE=1 makes this an error", pytrace=False)
-        pytest.skip(message)
+        skip_unless_required(f"reference fixtures not found at {path} (set BIDASTEREO_REFERENCE_DIR)", "BIDASTEREO_REQUIRE_REFERENCE")
     return path
 
 

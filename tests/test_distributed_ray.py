@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from requirements import skip_unless_required
 from model_helpers import tiny_model
 
 from bidastereo import cli
@@ -37,10 +38,7 @@ CLI_SETTINGS = ["--iters", "2", "--window", "4", "--overlap", "1"]
 def ray_cluster() -> Iterator[object]:
     """The local cluster: started before anything imports ray (it must be, to stay on loopback)."""
     if importlib.util.find_spec("ray") is None:
-        message = 'Ray is not installed (pip install -e ".[test,ray]")'
-        if os.environ.get("BIDASTEREO_REQUIRE_RAY") == "1":
-            pytest.fail(message + "; BIDASTEREO_REQUIRE_RAY=1 makes this an error", pytrace=False)
-        pytest.skip(message)
+        skip_unless_required('Ray is not installed (pip install -e ".[test,ray]")', "BIDASTEREO_REQUIRE_RAY")
     from bidastereo.distributed import local_cluster
 
     with local_cluster(num_cpus=2, object_store_memory=100 * 2**20):

@@ -6,11 +6,11 @@ Like the golden tests (conftest.py), it is skipped where the frames are missing,
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 import torch
+from requirements import skip_unless_required
 
 from bidastereo.io import open_stereo
 
@@ -20,10 +20,7 @@ DEMO = Path(__file__).resolve().parents[2] / "shared" / "real-demo"
 @pytest.fixture(scope="module")
 def demo() -> Path:
     if not (DEMO / "left").is_dir():
-        message = f"real demo frames not found at {DEMO}"
-        if os.environ.get("BIDASTEREO_REQUIRE_REFERENCE") == "1":
-            pytest.fail(message + "; BIDASTEREO_REQUIRE_REFERENCE=1 makes this an error", pytrace=False)
-        pytest.skip(message)
+        skip_unless_required(f"real demo frames not found at {DEMO}", "BIDASTEREO_REQUIRE_REFERENCE")
     return DEMO
 
 

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from requirements import skip_unless_required
 
 from bidastereo import StereoVideoModel
 from bidastereo.flow import DISFlow
@@ -54,10 +55,10 @@ def test_dis_agrees_with_the_exact_flow_of_a_synthetic_clip(seed):
 def _require_checkpoint() -> None:
     if CHECKPOINT and DEMO.is_dir():
         return
-    message = "needs trained RAFT weights: set BIDASTEREO_CHECKPOINT to a released checkpoint (and ../shared/real-demo)"
-    if os.environ.get("BIDASTEREO_REQUIRE_CHECKPOINT") == "1":
-        pytest.fail(message + "; BIDASTEREO_REQUIRE_CHECKPOINT=1 makes this an error", pytrace=False)
-    pytest.skip(message)
+    skip_unless_required(
+        "needs trained RAFT weights: set BIDASTEREO_CHECKPOINT to a released checkpoint (and ../shared/real-demo)",
+        "BIDASTEREO_REQUIRE_CHECKPOINT",
+    )
 
 
 def test_dis_and_trained_raft_agree_on_real_frames():
