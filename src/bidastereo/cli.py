@@ -110,6 +110,12 @@ def even_iterations(text: str) -> int:
     return int(text)
 
 
+def progress_bar_wanted() -> bool:
+    """A progress bar on a terminal only: in a log file or a pipe its redraws are noise around the one
+    line that matters (an error, a summary)."""
+    return sys.stderr.isatty()
+
+
 # --------------------------------------------------------------------------------- predict
 def predict(arguments: argparse.Namespace) -> int:
     """``bidastereo predict``: write the disparity (and more) of every frame of a stereo video."""
@@ -117,7 +123,7 @@ def predict(arguments: argparse.Namespace) -> int:
     logger.info(
         "input: %d x %d (HxW), %s frames", *prepared.input_size, prepared.total or "unknown number of"
     )
-    report = run_prediction(prepared, progress=True)
+    report = run_prediction(prepared, progress=progress_bar_wanted())
     if report.complete:
         print(f"every output exists already in '{arguments.out}'; nothing to do")
         return 0
@@ -176,7 +182,7 @@ def predict_many(arguments: argparse.Namespace) -> int:
         max_retries=arguments.max_retries,
     )
     start = time.perf_counter()
-    results = run_jobs(jobs, cluster, progress=True)
+    results = run_jobs(jobs, cluster, progress=progress_bar_wanted())
     print(summary_table(results))
     print(f"in {time.perf_counter() - start:.1f} s")
     return 0 if all(result.ok for result in results) else 1
@@ -341,7 +347,7 @@ def demo(arguments: argparse.Namespace) -> int:
         outputs=OutputOptions(visualisations=("png",)), network=NetworkSettings(device=arguments.device),
         existing="overwrite" if arguments.overwrite else "refuse", threads=arguments.threads,
     )  # fmt: skip
-    report = run_prediction(job, progress=True)
+    report = run_prediction(job, progress=progress_bar_wanted())
     disparity = np.stack([np.load(path) for path in sorted((out / "prediction" / "disparity").glob("frame_*.npy"))])
     scores = sequence_metrics(disparity, clip.disparity, clip.visible)
     middle = len(disparity) // 2
