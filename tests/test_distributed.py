@@ -19,6 +19,7 @@ from bidastereo import cli
 from bidastereo.distributed import Job, Segment, plan_segments, read_manifest
 from bidastereo.errors import InputError, ReadError
 from bidastereo.io import StereoFrameFolders, write_rgb_png
+from bidastereo.jobs import NetworkSettings, PredictionJob
 from bidastereo.schedule import make_schedule, plan
 
 #: Runs Python with ``ray`` unimportable, as in an installation without the extra.
@@ -210,3 +211,71 @@ def test_predict_json_records_segments_only_where_they_change_the_values():
     )
     assert _extra_settings(carried, 500) == {"segment_frames": 500}
     assert _extra_settings(carried, None) == {}
+
+
+# --------------------------------------------------------------------------------- GPUs
+def gpu_job(device: str | None) -> PredictionJob:
+    return PredictionJob("l", "r", "o", "bidastereo-compact", network=NetworkSettings(device=device))
+
+
+class FakeCluster:
+    """What ``_workers_that_fit`` reads of Ray: the cluster's resources."""
+
+    def __init__(self, resources: dict[str, float]) -> None:
+        self.resources = resources
+
+    def cluster_resources(self) -> dict[str, float]:
+        return self.resources
+
+
+def test_workers_hold_a_gpu_each_by_default_where_the_cluster_has_gpus():
+    from bidastereo.distributed import _gpus_per_task, _workers_that_fit
+
+    gpus, cpus = {"CPU": 16.0, "GPU": 2.0}, {"CPU": 16.0}
+    assert _gpus_per_task(None, [gpu_job(None)], gpus) == 1.0
+    assert _gpus_per_task(None, [gpu_job("cuda:0")], gpus) == 1.0
+    assert _gpus_per_task(None, [gpu_job(None)], cpus) == 0.0
+    assert _gpus_per_task(None, [gpu_job("cpu")], gpus) == 0.0  # no job can use them
+    assert _gpus_per_task(0.5, [gpu_job(None)], gpus) == 0.5
+    assert _workers_that_fit(FakeCluster(gpus), 1.0, _gpus_per_task(None, [gpu_job(None)], gpus)) == 2
+    with pytest.raises(InputError, match="a job asks for device 'cuda', but the workers would hold no GPU: give them"):
+        _gpus_per_task(0.0, [gpu_job(None), gpu_job("cuda")], gpus)
+    with pytest.raises(InputError, match="would hold no GPU: the cluster has none"):
+        _gpus_per_task(None, [gpu_job("cuda")], cpus)
+
+
+def test_a_worker_runs_on_its_own_gpu_never_on_one_it_does_not_hold(monkeypatch: pytest.MonkeyPatch):
+    from bidastereo import distributed
+    from bidastereo.distributed import _device_on_worker, _PredictionWorker
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert _device_on_worker(None, [3]) == "cuda"  # Ray shows the worker its GPU 3 as cuda:0
+    assert _device_on_worker(None, []) == "cpu"  # GPUs visible to a worker that holds none (Ray's announced change)
+    assert _device_on_worker("cpu", [0]) == "cpu"
+    with pytest.raises(InputError, match="the job asks for device 'cuda:1', but its Ray worker holds no GPU"):
+        _device_on_worker("cuda:1", [])
+    monkeypatch.setattr(distributed, "_import_ray", lambda: type("Ray", (), {"get_gpu_ids": staticmethod(lambda: [])}))
+    assert _PredictionWorker._here(gpu_job(None)).network.device == "cpu"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert _device_on_worker(None, []) is None  # the default: MPS or the CPU
+    with pytest.raises(InputError, match="this Ray worker holds GPU 0, but PyTorch sees no CUDA device"):
+        _device_on_worker(None, [0])
+
+
+def test_gpus_per_task_is_auto_on_the_command_line_and_the_summary_names_each_jobs_device():
+    from bidastereo.distributed import JobResult, summary_table
+
+    parser = cli.build_parser()
+    common = ["predict-many", "jobs.csv", "--checkpoint", "bidastereo-compact"]
+    assert parser.parse_args(common).gpus_per_task is None
+    assert parser.parse_args([*common, "--gpus-per-task", "auto"]).gpus_per_task is None
+    assert parser.parse_args([*common, "--gpus-per-task", "0.5"]).gpus_per_task == 0.5
+    with pytest.raises(SystemExit):
+        parser.parse_args([*common, "--gpus-per-task", "many"])
+    results = [JobResult(gpu_job(None), frames=5, devices=("cuda",)), JobResult(gpu_job(None), status="failed", error="bad")]
+    table = summary_table(results)
+    assert table.splitlines()[:3] == [
+        "job   frames   seconds  device  status",
+        "o          5       0.0  cuda    done",
+        "o          0       0.0  -       failed: bad",
+    ]

@@ -25,6 +25,7 @@ from model_helpers import tiny_model
 
 from bidastereo import cli
 from bidastereo.distributed import Job, JobResult, predict_many
+from bidastereo.errors import InputError
 from bidastereo.io import VideoWriter, read_pfm, write_rgb_png
 from bidastereo.weights import save_trained_weights
 
@@ -192,6 +193,7 @@ def test_three_videos_equal_sequential_predict_on_loopback_only(ray_cluster: obj
         results = ok(predict_many(jobs, checkpoint, formats=["npy", "pfm"], depth=True, focal=50.0, baseline=0.1, **SETTINGS))
     assert watch.seen > 0 and watch.outside == []
     assert [result.frames for result in results] == [7, 6, 5]
+    assert [result.devices for result in results] == [("cpu",)] * 3  # the cluster has no GPU: gpus_per_task auto is 0
     assert sum(result.model_loads for result in results) <= 2  # two workers, one model each; three videos
     for job in jobs:
         options = ["--format", "npy,pfm", "--depth", "--focal", "50", "--baseline", "0.1"]
@@ -230,11 +232,21 @@ def test_a_bad_job_fails_alone_with_its_error_in_the_summary(
     assert status == 1
     lines = {line.split()[0]: line for line in summary.splitlines()[1:4]}
     good_line = lines[str(good.out)].split()
-    assert good_line[1] == "6" and good_line[3] == "done"
+    assert good_line[1] == "6" and good_line[3:] == ["cpu", "done"]
     assert f"failed: stereo input '{tmp_path / 'missing' / 'left'}' does not exist" in lines[str(tmp_path / "missing" / "out")]
     assert f"failed: cannot decode image file '{corrupt.left / '0004.png'}'" in lines[str(corrupt.out)]
     assert "3 jobs: 1 succeeded, 2 failed" in summary
     assert_same_outputs(good.out, predict_sequentially(good, checkpoint, tmp_path / "sequential"))
+
+
+def test_cuda_on_a_cluster_without_gpus_is_one_error_before_any_worker_starts(
+    ray_cluster: object, checkpoint: Path, tmp_path: Path
+):
+    """Not a silent run on the CPU, nor one failure per job."""
+    job = folder_job(tmp_path / "clip", frames=3)
+    with pytest.raises(InputError, match="a job asks for device 'cuda', but the workers would hold no GPU: the cluster has none"):
+        predict_many([job], checkpoint, device="cuda", **SETTINGS)
+    assert not job.out.exists()
 
 
 def test_a_worker_killed_mid_video_is_retried_and_the_outputs_are_complete_and_exact(

@@ -8,6 +8,7 @@ Runs use the packaged ``bidastereo-compact`` on a synthetic clip of 64x64 (windo
 from __future__ import annotations
 
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -158,3 +159,31 @@ def test_resume_of_a_complete_folder_computes_nothing(clip: Path, compact: Stere
     assert again.complete and again.frames_computed == 0
     files = {path: path.read_bytes() for path in disparity_files(tmp_path / "out")}
     assert len(files) == 4 and np.load(next(iter(files))).dtype == np.float32
+
+
+def test_a_carrying_resume_without_the_state_of_the_first_missing_window_starts_from_an_earlier_one(
+    clip: Path, compact: StereoVideoModel, tmp_path: Path
+):
+    """A kill between writing a window's frames and storing the next window's state leaves no
+    state for the window that emits the first missing frame: the resume refines from the latest
+    window before it with a stored state, and its files are still the uninterrupted run's."""
+    network = NetworkSettings(carry_state=True)
+    whole = PredictionJob(clip / "left", clip / "right", tmp_path / "whole", "bidastereo-compact", network=network, threads=1)
+    run_prediction(whole, compact)
+    out = tmp_path / "cut"
+    shutil.copytree(tmp_path / "whole", out)
+    schedule = make_schedule("stream", 5, 1)  # the compact model's recommendation: windows every 4 frames
+    steps = plan(schedule, FRAMES)
+    first_missing = 33  # emitted by the window at 32, whose state the "killed" run did not store
+    assert steps[8][0].start == 32 and 33 in [steps[8][0].frames[p] for p in steps[8][1]]
+    for path in disparity_files(out)[first_missing:]:
+        path.unlink()
+    for path in (out / MOTION_STATE_FOLDER).glob("window_*.safetensors"):
+        if int(path.stem.removeprefix("window_")) >= 32:
+            path.unlink()
+    assert (out / MOTION_STATE_FOLDER / "window_000028.safetensors").is_file()
+    report = run_prediction(PredictionJob(**{**whole.__dict__, "out": out, "existing": "resume"}), compact)
+    assert report.start == 28 and report.frames_computed == FRAMES - 28  # refined from the window at 28
+    assert report.frames_warmed_up == 8 and report.frames_written == FRAMES - first_missing
+    for path in disparity_files(tmp_path / "whole"):
+        assert (out / "disparity" / path.name).read_bytes() == path.read_bytes(), path.name

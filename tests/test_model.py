@@ -48,7 +48,7 @@ def test_result_reports_its_settings(random_model):
     assert result.num_frames == 3 and result.frames_per_second > 0
     assert result.settings == {
         "iters": 2, "window": 20, "overlap": 4, "carry_state": False, "schedule": "stream", "flow": "raft",
-        "precision": "fp32", "device": "cpu",
+        "precision": "fp32", "allow_tf32": False, "device": "cpu",
     }
 
 

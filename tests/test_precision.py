@@ -18,8 +18,9 @@ from hypothesis import given, settings
 
 from bidastereo import InputError, RAFTFlow, cli
 from bidastereo.network import RAFT
+from bidastereo.network.raft import CorrelationPyramid
 from bidastereo.ops import banded_correlation, bilinear_sample, convex_upsample, local_correlation
-from bidastereo.precision import PRECISIONS, autocast, check_precision
+from bidastereo.precision import PRECISIONS, arithmetic, autocast, check_precision
 from model_helpers import random_clip, tiny_config, tiny_model
 
 CPU = torch.device("cpu")
@@ -170,6 +171,23 @@ def test_reduced_type_correlation_is_closer_to_float64_than_a_bf16_elementwise_m
     assert (reduced - exact).abs().max() < 0.05 * exact.abs().max()
 
 
+def test_fp16_correlations_stay_finite_where_their_plain_sums_pass_the_fp16_range():
+    """Features of 16 in each of 256 channels: a plain fp16 sum of their products is 65536, past
+    fp16's largest value (65504); the shipped compact model's largest feature is 12.6 on its test
+    clip (measured, its 128 channels summing to at most 1208)."""
+    generator = torch.Generator().manual_seed(0)
+    left = 16 + torch.rand(1, 256, 3, 20, generator=generator)
+    right = 16 + torch.rand(1, 256, 3, 20, generator=generator)
+    assert torch.isinf((left.half() * right.half()).sum(1, dtype=torch.float16)).all()  # what the plain sum gives
+    expected = local_correlation(left, right, (1, 9))
+    reduced = local_correlation(left.half(), right.half(), (1, 9))
+    assert torch.isfinite(reduced).all()
+    torch.testing.assert_close(reduced.float(), expected, rtol=2e-3, atol=0)
+    volume = CorrelationPyramid.volume(left.half(), right.half())
+    assert torch.isfinite(volume).all()
+    torch.testing.assert_close(volume.float(), CorrelationPyramid.volume(left, right), rtol=2e-3, atol=0)
+
+
 # ----------------------------------------------------------------------------- RAFT at a lower resolution
 def test_raft_at_half_resolution_returns_quarter_grid_flows():
     torch.manual_seed(0)
@@ -196,6 +214,92 @@ def test_raft_flows_of_a_translation_keep_their_size_at_half_resolution():
     quarter = _to_quarter_grid(flows, (64, 80))  # ...is (0.5, 2/3) px on the 64x80 grid
     torch.testing.assert_close(quarter[0, 0], torch.full((64, 80), 0.5))
     torch.testing.assert_close(quarter[0, 1], torch.full((64, 80), 64 / 96))
+
+
+# ----------------------------------------------------------------------------- GPUs, shown on the CPU
+CUDA = torch.device("cuda:0")
+
+
+def test_bf16_needs_compute_capability_8_on_the_gpu_asked_for(monkeypatch: pytest.MonkeyPatch):
+    """A T4 or V100 (7.x) only emulates bf16; the check reads the requested GPU, not the current one."""
+    capabilities = {0: (7, 5), 1: (8, 6)}
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device: capabilities[torch.device(device).index])
+    assert check_precision("bf16", torch.device("cuda:1")) == torch.bfloat16
+    with pytest.raises(InputError, match=r"'bf16' needs a GPU of compute capability 8.0 or more .*cuda:0 has 7.5"):
+        check_precision("bf16", torch.device("cuda:0"))
+    assert check_precision("fp16", torch.device("cuda:0")) == torch.float16
+
+
+def tf32_flags() -> tuple[object, ...]:
+    """The flags that decide TF32 for cuDNN convolutions and cuBLAS products (PyTorch's new API
+    where it has one)."""
+    if hasattr(torch.backends.cudnn, "conv"):
+        return torch.backends.cudnn.conv.fp32_precision, torch.backends.cuda.matmul.fp32_precision
+    return torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+
+
+def test_fp32_on_cuda_computes_without_tf32_unless_allowed_and_restores_the_flags():
+    """Setting the flags needs no GPU: the test reads them inside and after the context."""
+    before = tf32_flags()
+    assert before[0] in ("tf32", True)  # PyTorch's default: TF32 convolutions
+    with arithmetic("fp32", CUDA):
+        assert tf32_flags() in (("ieee", "ieee"), (False, False))
+    assert tf32_flags() == before
+    with pytest.raises(KeyboardInterrupt), arithmetic("fp32", CUDA):
+        raise KeyboardInterrupt
+    assert tf32_flags() == before
+    for device, allow in ((CUDA, True), (CPU, False)):
+        with arithmetic("fp32", device, allow_tf32=allow):
+            assert tf32_flags() == before
+
+
+@pytest.mark.filterwarnings("ignore:CUDA is not available:UserWarning")
+def test_reduced_precision_on_cuda_sums_its_products_in_float32(monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device: (8, 0))
+    matmul = torch.backends.cuda.matmul
+    before = (matmul.allow_fp16_reduced_precision_reduction, matmul.allow_bf16_reduced_precision_reduction)
+    assert before == (True, True)  # PyTorch's default: reduced-precision reductions allowed
+    with arithmetic("fp16", CUDA):
+        assert not matmul.allow_fp16_reduced_precision_reduction
+    with arithmetic("bf16", CUDA):
+        assert not matmul.allow_bf16_reduced_precision_reduction
+    assert (matmul.allow_fp16_reduced_precision_reduction, matmul.allow_bf16_reduced_precision_reduction) == before
+
+
+def test_predict_runs_its_windows_in_the_calls_arithmetic(monkeypatch: pytest.MonkeyPatch):
+    from bidastereo import streaming
+
+    calls = []
+
+    def recorded(precision, device, *, allow_tf32=False):
+        calls.append((precision, device.type, allow_tf32))
+        return arithmetic(precision, device, allow_tf32=allow_tf32)
+
+    monkeypatch.setattr(streaming, "arithmetic", recorded)
+    left, right = random_clip(frames=3, height=40, width=48)
+    result = tiny_model().predict(left, right, iters=2, window=3, flow="dis", allow_tf32=True)
+    assert calls == [("fp32", "cpu", True)] and result.settings["allow_tf32"] is True
+    assert tiny_model().predict(left, right, iters=2, window=3, flow="dis").settings["allow_tf32"] is False
+
+
+def test_channels_last_3d_is_used_for_the_cpus_reduced_types_only():
+    """Tuned for oneDNN; the meta device stands in for a GPU."""
+    from bidastereo.network.update import SeparableConvGRU3D
+
+    def channels_last(device: str, dtype: torch.dtype) -> bool:
+        """Whether the GRU's convolutions get channels-last inputs."""
+        gru = SeparableConvGRU3D(4, 4, wide_kernel=3, kernel=3).to(device, dtype)
+        seen = []
+        gru.convz1[0].register_forward_pre_hook(  # the first: it reads the layout the GRU was given
+            lambda module, inputs: seen.append(inputs[0].is_contiguous(memory_format=torch.channels_last_3d))
+        )
+        hidden, x = torch.rand(2, 1, 4, 3, 5, 6, dtype=dtype, device=device)
+        gru(hidden, x)
+        return seen[0]
+
+    assert channels_last("cpu", torch.bfloat16)
+    assert not channels_last("cpu", torch.float32)
+    assert not channels_last("meta", torch.bfloat16)
 
 
 # ----------------------------------------------------------------------------- the command line

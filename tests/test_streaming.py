@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from model_helpers import random_clip, tiny_model
 
 from bidastereo.config import BiDAStereoConfig
+from bidastereo.errors import BiDAStereoError
 from bidastereo.flow import FlowBackend, RAFTFlow
 from bidastereo.network import CascadeOutput
 from bidastereo.ops import Padding
@@ -118,6 +119,34 @@ def test_carried_state_enters_the_next_window_at_1_16():
     assert torch.equal(second_initial[:2], first_final[3:5])  # frames 3 and 4
     fresh = model.network.initial_motion_state(3, *second_initial.shape[-2:])
     assert torch.equal(second_initial[2:], fresh)
+
+
+
+def test_warm_up_windows_fill_the_caches_without_refining_and_the_next_window_is_exact():
+    """A run restarted at a window of the sequential run, with its first two windows only
+    filling the caches, refines from its third window on and gives the sequential run's bits
+    there (RAFT flow: the batches it caches frame encodings in are the same)."""
+    model = tiny_model()
+    left, right = random_clip(17)
+    options = dict(iters=2, window=5, overlap=1, flow=RAFTFlow(model.raft))
+    whole = model.predict(left, right, **options).disparity  # windows start at 0, 4, 8, 12
+    refined = []
+    refine = model.network.refine
+    model.network.refine = lambda *args, **kwargs: refined.append(args[4]) or refine(*args, **kwargs)
+    restart = 4
+    part = list(model.stream(left[restart:], right[restart:], refine_from=8, **options))  # windows at 4, 8: warm-up
+    assert [index for index, _ in part] == list(range(8, 13))  # from the first refined window's first frame
+    assert refined == [5]  # one window refined: [12, 17)
+    for index, disparity in part[1:]:  # frame 12 belongs to the window at 8 in the sequential run
+        assert torch.equal(disparity, whole[restart + index]), restart + index
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True, "4"])
+def test_refine_from_must_be_a_frame_index(value):
+    model = tiny_model()
+    left, right = random_clip(3)
+    with pytest.raises(BiDAStereoError, match="refine_from must be a frame index"):
+        model.stream(left, right, iters=2, window=5, refine_from=value)
 
 
 # ------------------------------------------------------------------ engine with a stand-in network

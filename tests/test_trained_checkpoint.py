@@ -262,7 +262,7 @@ def test_raft_flow_without_raft_weights_is_one_clear_error(trained_file: Path, l
 # --------------------------------------------------------------------------------- recommended settings
 def test_recommended_settings_are_used_and_reported(loaded, clip):
     result = loaded.predict(*clip)
-    assert result.settings == RECOMMENDED | {"flow": "dis", "precision": "fp32", "device": "cpu"}
+    assert result.settings == RECOMMENDED | {"flow": "dis", "precision": "fp32", "allow_tf32": False, "device": "cpu"}
     assert [index for index, _ in loaded.stream(*clip, iters=2, window=1)] == [0, 1]
 
 
@@ -271,7 +271,7 @@ def test_given_settings_override_the_recommended_ones(loaded, clip):
     # overlap 2 is recommended but does not fit a window of 2: max(1, 2 // 5) instead
     assert result.settings == {
         "iters": 2, "window": 2, "overlap": 1, "carry_state": True, "schedule": "stream",
-        "flow": "dis", "precision": "fp32", "device": "cpu",
+        "flow": "dis", "precision": "fp32", "allow_tf32": False, "device": "cpu",
     }
 
 

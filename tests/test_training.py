@@ -282,3 +282,60 @@ def test_raft_flow_is_frozen_and_loaded_from_the_initial_checkpoint(tmp_path):
     assert np.isfinite(trainer.step()["loss"])
     with pytest.raises(InputError, match="needs init"):
         Trainer(Recipe(**{**recipe.__dict__, "init": None}), tmp_path / "run2")
+
+
+# ----------------------------------------------------------------------------- devices other than the CPU
+@pytest.mark.filterwarnings("ignore:for .*copying from a non-meta parameter:UserWarning")
+def test_a_run_resumes_on_a_device_other_than_the_cpu(tiny_recipe, tmp_path):
+    """The checkpoint is read onto the CPU: read onto the training device, its RNG state would be a
+    GPU tensor, which torch.set_rng_state refuses. The meta device stands in for a GPU here."""
+    first = Trainer(tiny_recipe, tmp_path)
+    first.run(progress=False, until=lambda: first.state.step >= 2)
+    resumed = Trainer(tiny_recipe, tmp_path, device="meta")
+    assert resumed.state.step == 2
+    assert next(resumed.state.network.parameters()).device.type == "meta"
+
+
+def test_a_checkpoint_on_cuda_saves_and_restores_the_gpus_generator(monkeypatch):
+    from bidastereo import training
+
+    generators = {0: torch.tensor([1, 2], dtype=torch.uint8), 1: torch.tensor([3], dtype=torch.uint8)}
+    restored = {}
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device: generators[device.index].clone())
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda state, device: restored.update({device.index: state}))
+    saved = training._rng_states(torch.device("cuda:1"))
+    assert torch.equal(saved["cuda_rng"], generators[1]) and torch.equal(saved["torch_rng"], torch.get_rng_state())
+    training._restore_rng_states(saved, torch.device("cuda:1"))
+    assert list(restored) == [1] and torch.equal(restored[1], generators[1])
+    assert "cuda_rng" not in training._rng_states(torch.device("cpu"))
+
+
+def test_training_on_mps_is_refused_before_anything_runs(tiny_recipe, tmp_path):
+    with pytest.raises(InputError, match="training on MPS is not supported: PyTorch has no MPS backward of grid_sampler_2d"):
+        Trainer(tiny_recipe, tmp_path, device="mps")
+    assert not (tmp_path / CHECKPOINT_NAME).exists()
+
+
+@pytest.mark.filterwarnings("ignore:Detected call of `lr_scheduler.step\\(\\)` before `optimizer.step\\(\\)`")
+def test_a_non_finite_loss_under_loss_scaling_skips_the_step_and_lowers_the_scale(tiny_recipe, tmp_path, monkeypatch):
+    """fp16 (CUDA only) scales its loss; an overflow there is the scaler's to skip, as after it. A CPU
+    scaler stands in for CUDA's."""
+    from bidastereo import training
+
+    trainer = Trainer(tiny_recipe, tmp_path)
+    trainer.scaler = torch.amp.GradScaler("cpu", init_scale=1024.0)
+    before = {k: v.clone() for k, v in trainer.state.network.state_dict().items()}
+    real_loss = training.batch_loss
+
+    def overflowing_loss(*arguments):
+        loss, epe = real_loss(*arguments)
+        return loss * float("inf"), epe
+
+    monkeypatch.setattr(training, "batch_loss", overflowing_loss)
+    record = trainer.step()
+    assert record["skipped"] and trainer.state.step == 1 and not np.isfinite(record["loss"])
+    assert trainer.scaler.get_scale() == 512.0
+    assert all(torch.equal(before[k], v) for k, v in trainer.state.network.state_dict().items())
+    trainer.scaler = torch.amp.GradScaler("cpu", enabled=False)  # without loss scaling it is an error
+    with pytest.raises(FloatingPointError, match="training loss became inf at step 1"):
+        trainer.step()

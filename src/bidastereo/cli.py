@@ -130,6 +130,7 @@ def predict(arguments: argparse.Namespace) -> int:
     elapsed = max(report.seconds, 1e-9)
     computed = (
         f"; the network ran on {report.frames_computed} frames from frame {report.start}"
+        + (f", after {report.frames_warmed_up} frames of warm-up (encoder and flow)" if report.frames_warmed_up else "")
         if report.start or report.frames_computed != report.frames_written
         else ""
     )
@@ -475,7 +476,7 @@ def add_train_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--flow", choices=registered_flow_backends(), help="frozen flow backend (default dis)")
     run.add_argument("--validate-every", type=positive_integer)
     run.add_argument("--checkpoint-every", type=positive_integer)
-    run.add_argument("--device", help="cpu (default), cuda, cuda:1, mps")
+    run.add_argument("--device", help="cpu (default), cuda, cuda:1 (not mps: PyTorch has no MPS backward of grid_sample)")
     run.add_argument("--threads", type=positive_integer, help="torch CPU threads")
     run.add_argument("--export", metavar="OUT.safetensors", help="when the run is complete, save its fp16 weights here")
     run.add_argument("--export-metadata", metavar="CARD.json",
@@ -496,6 +497,16 @@ def non_negative_number(text: str) -> float:
     if not (math.isfinite(value) and value >= 0):
         raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
     return value
+
+
+def gpus_per_task(text: str) -> float | None:
+    """``auto`` (``None``: ``bidastereo.distributed`` decides) or a number of GPUs >= 0."""
+    if text == "auto":
+        return None
+    try:
+        return non_negative_number(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected auto or a number >= 0, got {text!r}") from None
 
 
 def non_negative_integer(text: str) -> int:
@@ -613,7 +624,11 @@ def add_cluster_options(run: argparse.ArgumentParser) -> None:
         "--ray-address", metavar="ADDRESS", help="cluster for ray.init(address=...) (default: a local instance, loopback only)"
     )
     cluster.add_argument("--cpus-per-task", type=positive_number, default=1.0, help="CPUs a worker holds (default 1)")
-    cluster.add_argument("--gpus-per-task", type=non_negative_number, default=0.0, help="GPUs (or a fraction) a worker holds")
+    cluster.add_argument(
+        "--gpus-per-task", type=gpus_per_task, default=None, metavar="GPUS",
+        help="GPUs (or a fraction) a worker holds (default auto: 1 where the cluster has GPUs and --device is cuda or "
+        "unset, else 0)",
+    )
     cluster.add_argument("--workers", type=positive_integer, help="workers, one model each (default: as many as fit)")
     cluster.add_argument(
         "--segment-frames", type=positive_integer, metavar="N", help="cut longer videos into segments of about N frames"

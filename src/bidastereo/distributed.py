@@ -195,7 +195,8 @@ class JobResult:
     """What happened to a job: ``status`` ``"done"``, ``"complete"`` (every output existed and
     nothing was computed) or ``"failed"`` (``error`` says why); ``frames`` processed by its tasks,
     ``seconds`` they took (summed over tasks run in parallel); ``segments``: tasks it was cut
-    into; ``model_loads``: how many of them had to load the model (each worker loads it once)."""
+    into; ``model_loads``: how many of them had to load the model (each worker loads it once);
+    ``devices``: the devices its tasks ran on (``"cuda"`` is the worker's own GPU)."""
 
     job: PredictionJob
     status: Literal["done", "complete", "failed"] = "done"
@@ -204,6 +205,7 @@ class JobResult:
     segments: int = 0
     model_loads: int = 0
     error: str | None = None
+    devices: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -211,13 +213,15 @@ class JobResult:
 
 
 def summary_table(results: Sequence[JobResult]) -> str:
-    """One line per job (its output folder, frames, seconds, status), then the totals."""
+    """One line per job (its output folder, frames, seconds, devices, status), then the totals."""
     names = [str(result.job.out) for result in results]
+    devices = [",".join(result.devices) or "-" for result in results]
     width = max([len("job"), *map(len, names)])
-    lines = [f"{'job':<{width}}  {'frames':>7}  {'seconds':>8}  status"]
-    for name, result in zip(names, results):
+    device_width = max([len("device"), *map(len, devices)])
+    lines = [f"{'job':<{width}}  {'frames':>7}  {'seconds':>8}  {'device':<{device_width}}  status"]
+    for name, device, result in zip(names, devices, results):
         status = f"failed: {result.error}" if result.status == "failed" else result.status
-        lines.append(f"{name:<{width}}  {result.frames:>7}  {result.seconds:>8.1f}  {status}")
+        lines.append(f"{name:<{width}}  {result.frames:>7}  {result.seconds:>8.1f}  {device:<{device_width}}  {status}")
     failed = sum(not result.ok for result in results)
     frames = sum(result.frames for result in results)
     lines.append(f"{len(results)} jobs: {len(results) - failed} succeeded, {failed} failed; {frames} frames computed")
@@ -319,6 +323,38 @@ class _TaskResult:
     frames: int
     seconds: float
     loaded_model: bool
+    device: str
+
+
+def _device_on_worker(device: str | None, gpus: Sequence[object]) -> str | None:
+    """The device a job asking for ``device`` (``None``: the default) runs on in a worker that
+    holds the GPUs ``gpus`` (Ray's ids).
+
+    Ray hides from a worker the GPUs it does not hold (``CUDA_VISIBLE_DEVICES``), so ``"cuda"`` is
+    its own first GPU. The default is that GPU, else the CPU where CUDA devices are visible all
+    the same (Ray has announced that it will stop hiding them from workers that hold none): never
+    a GPU another worker holds. One clear error where the worker's GPU cannot be used.
+    """
+    if gpus and not torch.cuda.is_available():
+        raise InputError(
+            f"this Ray worker holds GPU {', '.join(map(str, gpus))}, but PyTorch sees no CUDA device (torch "
+            f"{torch.__version__}, CUDA_VISIBLE_DEVICES={os.environ.get('CUDA_VISIBLE_DEVICES')!r}): install a CUDA "
+            "build of torch on the cluster's nodes, or run with --gpus-per-task 0"
+        )
+    if device is None:
+        return "cuda" if gpus else "cpu" if torch.cuda.is_available() else None
+    if _device_type(device) == "cuda" and not gpus:
+        raise InputError(f"the job asks for device {device!r}, but its Ray worker holds no GPU (--gpus-per-task 0)")
+    return device
+
+
+def _device_type(device: str | None) -> str | None:
+    """``"cuda"``, ``"cpu"``, ... of a device name; ``None`` for the default (or a name that is not
+    one, which the worker's checks report)."""
+    try:
+        return None if device is None else torch.device(device).type
+    except (RuntimeError, TypeError):
+        return None
 
 
 class _PredictionWorker:
@@ -327,8 +363,15 @@ class _PredictionWorker:
     def __init__(self) -> None:
         self._model: Any = None
 
+    @staticmethod
+    def _here(job: PredictionJob) -> PredictionJob:
+        """``job`` with the device it runs on in this worker (:func:`_device_on_worker`)."""
+        device = _device_on_worker(job.network.device, _import_ray().get_gpu_ids())
+        return job if device == job.network.device else replace(job, network=replace(job.network, device=device))
+
     def plan(self, job: PredictionJob, segment_frames: int | None) -> _JobPlan:
         """Check the job as ``predict`` does, prepare its output folder, and cut it into segments."""
+        job = self._here(job)
         prepared = prepare_prediction(job, extra_settings=_extra_settings(job, segment_frames))
         reader, writer = prepared.reader, prepared.writer
         total = prepared.total
@@ -361,7 +404,7 @@ class _PredictionWorker:
         """Write the job's files (of the segment's frames) into its prepared folder; the frames
         written so far go to the ``progress`` actor as ``task``'s count."""
         started = time.perf_counter()
-        job = replace(job, threads=job.threads or threads)
+        job = replace(self._here(job), threads=job.threads or threads)
         prepared = prepare_prediction(
             job, extra_settings=_extra_settings(job, segment_frames), existing="keep", folder_ready=True
         )
@@ -386,7 +429,8 @@ class _PredictionWorker:
             progress.report.remote(task, written)
 
         result = run_prediction(prepared, self._model, progress=report, segment=segment)
-        return _TaskResult(result.frames_written, time.perf_counter() - started, loaded_model)
+        logger.info("%s: %d frames on %s", job.out, result.frames_written, self._model.device)
+        return _TaskResult(result.frames_written, time.perf_counter() - started, loaded_model, str(self._model.device))
 
 
 def _extra_settings(job: PredictionJob, segment_frames: int | None) -> dict[str, object]:
@@ -407,7 +451,8 @@ class ClusterOptions:
 
     ``address``: ``ray.init(address=...)`` (``None``: the cluster this process initialised, else
     a local loopback-only instance of ``num_cpus`` CPUs); ``cpus_per_task``/``gpus_per_task``:
-    what a worker holds (its torch threads are ``cpus_per_task`` unless a job gives ``threads``);
+    what a worker holds (its torch threads are ``cpus_per_task`` unless a job gives ``threads``;
+    ``gpus_per_task=None``: 1 where the cluster has GPUs and a job may run on CUDA, else 0);
     ``workers``: how many (default: as many as fit); ``segment_frames``: cut longer videos into
     segments of about that many frames; ``max_retries``: restarts of a worker that died, and
     retries of its task.
@@ -416,7 +461,7 @@ class ClusterOptions:
     address: str | None = None
     num_cpus: int | None = None
     cpus_per_task: float = 1.0
-    gpus_per_task: float = 0.0
+    gpus_per_task: float | None = None
     workers: int | None = None
     segment_frames: int | None = None
     max_retries: int = 3
@@ -424,7 +469,7 @@ class ClusterOptions:
     def __post_init__(self) -> None:
         if not self.cpus_per_task > 0:
             raise InputError(f"cpus_per_task must be > 0, got {self.cpus_per_task!r}")
-        if not self.gpus_per_task >= 0:
+        if self.gpus_per_task is not None and not self.gpus_per_task >= 0:
             raise InputError(f"gpus_per_task must be >= 0, got {self.gpus_per_task!r}")
         for name in ("num_cpus", "workers", "segment_frames"):
             value = getattr(self, name)
@@ -465,21 +510,35 @@ def run_jobs(
         check_job(job)
         check_segment_options(job, cluster.segment_frames)
     with _cluster(cluster.address, cluster.num_cpus) as ray:
+        gpus = _gpus_per_task(cluster.gpus_per_task, jobs, ray.cluster_resources())
         progress_counter = ray.remote(num_cpus=0)(_Progress).remote()
         worker_class = ray.remote(_PredictionWorker).options(
             num_cpus=cluster.cpus_per_task,
-            num_gpus=cluster.gpus_per_task,
+            num_gpus=gpus,
             max_restarts=cluster.max_retries,
             max_task_retries=cluster.max_retries,
         )
-        count = cluster.workers or _workers_that_fit(ray, cluster.cpus_per_task, cluster.gpus_per_task)
+        count = cluster.workers or _workers_that_fit(ray, cluster.cpus_per_task, gpus)
         workers = [worker_class.remote() for _ in range(count)]
-        logger.info("%d workers, %g CPUs and %g GPUs each", count, cluster.cpus_per_task, cluster.gpus_per_task)
+        logger.info("%d workers, %g CPUs and %g GPUs each", count, cluster.cpus_per_task, gpus)
         try:
             return _Dispatcher(ray, list(jobs), cluster, workers, progress_counter, progress).run()
         finally:
             for actor in [*workers, progress_counter]:
                 ray.kill(actor)
+
+
+def _gpus_per_task(asked: float | None, jobs: Sequence[PredictionJob], resources: Mapping[str, float]) -> float:
+    """The GPUs a worker holds: ``asked``, or for ``None`` 1 where the cluster ``resources`` hold a
+    GPU and a job may run on CUDA (its device is ``cuda`` or the default), else 0. Jobs that ask
+    for CUDA on workers without GPUs are one error here, not one in every worker."""
+    types = {_device_type(job.network.device) for job in jobs}
+    if asked is None:
+        asked = 1.0 if resources.get("GPU", 0) >= 1 and types & {None, "cuda"} else 0.0
+    if asked == 0 and "cuda" in types:
+        where = "the cluster has none" if not resources.get("GPU") else "give them GPUs with --gpus-per-task"
+        raise InputError(f"a job asks for device 'cuda', but the workers would hold no GPU: {where}")
+    return asked
 
 
 def _workers_that_fit(ray: Any, cpus: float, gpus: float) -> int:
@@ -562,6 +621,7 @@ class _Dispatcher:
                         result.frames += value.frames
                         result.seconds += value.seconds
                         result.model_loads += value.loaded_model
+                        result.devices = tuple(dict.fromkeys([*result.devices, value.device]))
             report(ray.get(self.progress_counter.total.remote()), self.total_frames())
         finally:
             report(None, None)
@@ -637,7 +697,7 @@ def predict_many(
     segment_frames: int | None = None,
     address: str | None = None,
     cpus_per_task: float = 1.0,
-    gpus_per_task: float = 0.0,
+    gpus_per_task: float | None = None,
     workers: int | None = None,
     max_retries: int = 3,
     num_cpus: int | None = None,

@@ -19,7 +19,8 @@ first frame. Carry-free (``carry_state=False``, the default) a frame depends onl
 that emits it, so the run starts on the sequential run's window grid
 :data:`STREAM_WARMUP_WINDOWS` windows before the window that emits the first missing frame
 (the segment planner's rule, :func:`plan_segments`), and drops that lead-in: the files are bit
-for bit those of an uninterrupted run. With ``carry_state=True`` a frame depends on every
+for bit those of an uninterrupted run. The warm-up windows only fill the caches the next windows
+reuse (the encoder and the flow run on them, the refinement does not). With ``carry_state=True`` a frame depends on every
 window before it, through the motion state carried between windows; a run therefore stores the
 states each window starts from (at 1/16 resolution: a few kilobytes) in
 ``OUT/motion_states/`` (atomically; the last :data:`KEPT_MOTION_STATES` windows), and a resume
@@ -96,7 +97,8 @@ ExistingOutputs = Literal["refuse", "overwrite", "resume"]
 #: whose outputs it writes. The engine reuses the features and flows (and RAFT its frame
 #: encodings) that the previous window computed, in batches whose composition depends on that
 #: window, so a window's output is exactly the sequential run's only when the window before it
-#: ran as in that run too.
+#: filled those caches as in that run too. Warm-up windows compute only those caches (encoder
+#: and flow), not the refinement.
 STREAM_WARMUP_WINDOWS = 2
 
 #: The folder of ``OUT`` where a ``carry_state=True`` run stores the motion states its windows start from.
@@ -162,7 +164,9 @@ class PredictionReport:
     """What :func:`run_prediction` did: ``frames_computed`` by the network (a resumed run's
     lead-in included), ``frames_written`` (frames whose files were written or kept),
     ``files_written`` and ``files_kept`` (existing ones), ``start`` (the first frame the network
-    ran on), ``seconds``; ``complete``: every output existed and nothing was computed."""
+    ran on), ``seconds``; ``complete``: every output existed and nothing was computed;
+    ``frames_warmed_up``: the frames before ``start`` of a restart's warm-up windows, which only
+    the encoder and the flow ran on."""
 
     frames_computed: int
     frames_written: int
@@ -171,6 +175,7 @@ class PredictionReport:
     start: int
     seconds: float
     complete: bool = False
+    frames_warmed_up: int = 0
 
 
 @dataclass(frozen=True)
@@ -535,6 +540,8 @@ def run_prediction(
             if window_start + run.start >= first_exact:  # the warm-up windows' states are not the sequential run's
                 states.save(window_start + run.start, {frame + run.start: s for frame, s in carried.items()})
 
+        # The warm-up windows before the first exact one only fill the caches (no refinement).
+        refine_from = first_exact - run.start if inject_from else _first_written_window_start(prepared.schedule, run)
         written_total = len(run.written) if run.stop != _UNKNOWN_LENGTH else None
         report = _progress_reporter(progress, written_total)
         pairs = _pairs_of(prepared.reader, run, prepared.input_size)
@@ -549,6 +556,7 @@ def run_prediction(
             precision=prepared.settings["precision"],
             motion_states=injected,
             on_motion_states=store if states.enabled else None,
+            refine_from=refine_from,
         )
         computed = written = 0
         try:
@@ -573,8 +581,24 @@ def run_prediction(
         if total is None:
             check_point_cloud_frames(job.outputs.ply_frames, run.start + computed)
         return PredictionReport(
-            computed, written, writer.files_written, writer.files_kept, run.start, time.perf_counter() - started
+            computed,
+            written,
+            writer.files_written,
+            writer.files_kept,
+            run.start + refine_from,
+            time.perf_counter() - started,
+            frames_warmed_up=refine_from,
         )
+
+
+def _first_written_window_start(schedule: Schedule, run: Segment) -> int:
+    """Where, counted from ``run.start``, the run's window that emits its first written frame
+    starts: the windows before it (the warm-up) need only fill the caches that later windows reuse."""
+    if run.start == 0:
+        return 0
+    steps = plan(schedule, run.stop - run.start)
+    first_written = run.written.start - run.start
+    return next(window.start for window, emitted in steps if first_written in (window.frames[p] for p in emitted))
 
 
 @contextlib.contextmanager
@@ -617,12 +641,23 @@ def _plan_run(
     run, first_window = restart_segment(prepared.schedule, total, written)
     if not prepared.settings["carry_state"] or run.start == 0:
         return run, None
-    window_start = plan(prepared.schedule, total)[first_window][0].start
-    stored = _MotionStateStore(job.out / MOTION_STATE_FOLDER, True).load(window_start)
-    if stored is None:
-        logger.info("no stored motion state for the window at frame %d: the run starts at frame 0", window_start)
-        return Segment(0, run.stop, written, run.last), None
-    return run, (window_start, stored)
+    # A killed run has written the frames of a window before the next window stored the state it
+    # starts from, so the window that emits the first missing frame may have none: then the
+    # latest window before it that has one is the first exact window (its frames are recomputed
+    # and only the missing ones written).
+    steps = plan(prepared.schedule, total)
+    store = _MotionStateStore(job.out / MOTION_STATE_FOLDER, True)
+    for window in range(first_window, max(0, first_window - KEPT_MOTION_STATES), -1):
+        window_start = steps[window][0].start
+        stored = store.load(window_start)
+        if stored is not None:
+            window_emits = range(steps[window][0].frames[steps[window][1].start], written.stop)
+            start = run.start if window == first_window else restart_segment(prepared.schedule, total, window_emits)[0].start
+            if start == 0:
+                return Segment(0, run.stop, written, run.last), None
+            return Segment(start, run.stop, written, run.last), (window_start, stored)
+    logger.info("no stored motion state for the windows before frame %d: the run starts at frame 0", first_missing)
+    return Segment(0, run.stop, written, run.last), None
 
 
 #: The stop of a run over a video whose length is unknown (it runs to the end of the input).

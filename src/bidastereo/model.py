@@ -57,7 +57,7 @@ class DisparityResult:
     """What :meth:`StereoVideoModel.predict` returns."""
 
     disparity: DisparityVideo  # float32 CPU, positive disparities in pixels of the input frames
-    settings: Mapping[str, object]  # iters, window, overlap, carry_state, schedule, flow, device
+    settings: Mapping[str, object]  # iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, device
     elapsed_seconds: float
     num_frames: int = field(init=False)
 
@@ -248,9 +248,11 @@ class StereoVideoModel:
         schedule: str | None = None,
         flow: str | FlowBackend | None = None,
         precision: str = "fp32",
+        allow_tf32: bool = False,
         progress: bool | ProgressCallback | None = None,
         motion_states: Mapping[int, Mapping[int, Tensor]] | None = None,
         on_motion_states: Callable[[int, Mapping[int, Tensor]], None] | None = None,
+        refine_from: int = 0,
     ) -> Iterator[tuple[int, Disparity]]:
         """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
 
@@ -268,9 +270,16 @@ class StereoVideoModel:
         h/16, w/16] tensor}``; ``motion_states`` gives such states by a window's first frame,
         and they replace the carried ones when that window runs. Together they restart a
         carrying run exactly in its middle (:func:`bidastereo.jobs.run_prediction` does).
+        Windows that start before frame ``refine_from`` only compute the features and flows
+        the later windows reuse, and yield nothing (the warm-up windows of such a restart); the
+        first window after them yields from its first frame on, as a video's first window does.
         """
-        plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow, precision)
-        return self._stream(left, right, plan, options, backend, progress, motion_states, on_motion_states)
+        plan, options, backend = self._settings(
+            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32
+        )
+        if isinstance(refine_from, bool) or not isinstance(refine_from, int) or refine_from < 0:
+            raise InputError(f"refine_from must be a frame index (an integer >= 0), got {refine_from!r}")
+        return self._stream(left, right, plan, options, backend, progress, motion_states, on_motion_states, refine_from)
 
     def _stream(
         self,
@@ -282,6 +291,7 @@ class StereoVideoModel:
         progress: bool | ProgressCallback | None,
         motion_states: Mapping[int, Mapping[int, Tensor]] | None = None,
         on_motion_states: Callable[[int, Mapping[int, Tensor]], None] | None = None,
+        refine_from: int = 0,
     ) -> Iterator[tuple[int, Disparity]]:
         pairs = stereo_pairs(left, right)
         total = known_length(left)
@@ -295,7 +305,16 @@ class StereoVideoModel:
         try:
             for done, (index, disparity) in enumerate(
                 run_schedule(
-                    pairs, plan, self.network, backend, self.device, options, padding_for, motion_states, on_motion_states
+                    pairs,
+                    plan,
+                    self.network,
+                    backend,
+                    self.device,
+                    options,
+                    padding_for,
+                    motion_states,
+                    on_motion_states,
+                    refine_from,
                 ),
                 start=1,
             ):
@@ -316,6 +335,7 @@ class StereoVideoModel:
         schedule: str | None = None,
         flow: str | FlowBackend | None = None,
         precision: str = "fp32",
+        allow_tf32: bool = False,
         progress: bool | ProgressCallback | None = None,
     ) -> DisparityResult:
         """Disparity of every frame of a stereo video, ``result.disparity`` ``[T, H, W]``.
@@ -339,9 +359,14 @@ class StereoVideoModel:
           depends on the CPU) or ``"fp16"`` (CUDA, MPS): the convolutions and
           correlation products run in that type, coordinates and accumulators in float32, and
           the output is float32 either way (docs/precision.md).
+        * ``allow_tf32``: with fp32 on CUDA, let cuDNN and cuBLAS compute in TF32 (PyTorch's own
+          settings then apply: TF32 convolutions by default). Off by default, so that fp32 is the
+          exact function there too (docs/gpu.md); no effect on other devices and precisions.
         * ``progress``: ``True`` for a tqdm bar, or a callable ``(frames_done, total_or_None)``.
         """
-        plan, options, backend = self._settings(iters, window, overlap, carry_state, schedule, flow, precision)
+        plan, options, backend = self._settings(
+            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32
+        )
         start = time.perf_counter()
         frames = [disparity for _, disparity in self._stream(left, right, plan, options, backend, progress)]
         elapsed = time.perf_counter() - start
@@ -353,6 +378,7 @@ class StereoVideoModel:
             "schedule": plan.name,
             "flow": backend.name,
             "precision": options.precision,
+            "allow_tf32": options.allow_tf32,
             "device": str(self.device),
         }
         return DisparityResult(torch.stack(frames), settings, elapsed)
@@ -366,6 +392,7 @@ class StereoVideoModel:
         schedule: str | None,
         flow: str | FlowBackend | None,
         precision: str,
+        allow_tf32: bool = False,
     ) -> tuple[Schedule, WindowOptions, FlowBackend]:
         """Fill in the settings not given, then validate every one before any work.
 
@@ -376,7 +403,8 @@ class StereoVideoModel:
         iters, plan, carry_state = check_settings(**chosen)
         check_precision(precision, self.device)
         options = WindowOptions(
-            iters, share_between_windows=plan.name == "stream", carry_state=carry_state, precision=precision
+            iters, share_between_windows=plan.name == "stream", carry_state=carry_state, precision=precision,
+            allow_tf32=bool(allow_tf32),
         )
         backend = self.flow if flow is None else self._flow_backend(flow)
         return plan, options, backend

@@ -1,5 +1,6 @@
 """Pure tensor primitives the networks are built from: sampling, warping, correlation,
-upsampling and padding. Each lives here once and is tested directly.
+upsampling and padding (and :func:`owned`, for what caches keep). Each lives here once and is
+tested directly.
 
 Convention (every function here): tensors are NCHW; a 2-channel field holds ``(x, y)`` in that
 channel order, in pixels of the grid it lives on; pixel ``(x, y)`` is the centre of column ``x``
@@ -110,11 +111,16 @@ def banded_correlation(
     Each row of ``left`` is cut into ``block``-pixel pieces; a piece times the ``block + w - 1``
     right pixels it can meet gives every product it needs (and some it does not) in one matmul,
     whose diagonal band is the correlation. Every group of ``right`` shares the pieces of ``left``.
+    In fp16 both operands are scaled by ``C^-1/2`` before the products, so that they add up to the
+    mean directly: their plain sum can pass fp16's largest value (65504) where the mean does not.
     """
     win_h, win_w = window
     pad_y, pad_x = win_h // 2, win_w // 2
     batch, channels, height, width = left.shape
     groups = right.shape[1] // channels
+    scaled_first = left.dtype == torch.float16
+    if scaled_first:
+        left, right = left * channels**-0.5, right * channels**-0.5
     pieces = -(-width // block)
     spare = pieces * block - width  # zero columns that make the width a multiple of ``block``
     span = block + 2 * pad_x
@@ -131,8 +137,8 @@ def banded_correlation(
             # products[piece, x, x + j] is left pixel x against right pixel x + j - pad_x.
             diagonal = products.as_strided((batch * height * pieces, block, win_w), (block * span, span + 1, 1))
             out.append(diagonal.reshape(batch, height, pieces * block, win_w)[:, :, :width])
-    correlation = torch.stack(out, dim=3).reshape(batch, height, width, groups * win_h * win_w) / channels
-    return correlation.permute(0, 3, 1, 2)
+    correlation = torch.stack(out, dim=3).reshape(batch, height, width, groups * win_h * win_w)
+    return (correlation if scaled_first else correlation / channels).permute(0, 3, 1, 2)
 
 
 def _replicate_pad_channels_last(x: Tensor, pad_y: int, left: int, right: int) -> Tensor:
@@ -174,6 +180,14 @@ def resize_flow(
 ) -> Float[Tensor, "batch 2 new_height new_width"]:
     """Resize a flow field to ``size`` and multiply its values by ``scale`` (the grid's size ratio)."""
     return scale * resize(flow, size)
+
+
+def owned(x: Tensor) -> Tensor:
+    """``x`` if it holds no more memory than its own elements, else a copy that does: a slice of a
+    batch, kept in a cache, would keep the whole batch alive."""
+    if x.untyped_storage().nbytes() > x.numel() * x.element_size():
+        return x.clone()
+    return x
 
 
 @dataclass(frozen=True)

@@ -4,11 +4,16 @@
 and the correlation products under autocast; what the network adds up across iterations
 (disparity, RAFT's coordinates), every sampling coordinate and grid, and the convex-upsampling
 softmax stay float32, because a pixel coordinate of 300 held in bfloat16 is good only to 2 px.
+
+On CUDA, :func:`arithmetic` also sets the math libraries' own shortcuts for the duration of a
+computation: no TF32 in fp32 (cuDNN uses it for convolutions by default), and float32
+reductions in cuBLAS's fp16/bf16 matrix products (docs/gpu.md).
 """
 
 from __future__ import annotations
 
-from contextlib import AbstractContextManager, nullcontext
+from collections.abc import Iterator
+from contextlib import AbstractContextManager, ExitStack, contextmanager, nullcontext
 
 import torch
 
@@ -18,18 +23,27 @@ PRECISIONS = ("fp32", "bf16", "fp16")
 
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
+#: The first CUDA compute capability with bf16 arithmetic (Ampere); older GPUs only emulate it.
+BF16_CAPABILITY = (8, 0)
+
 
 def check_precision(precision: str, device: torch.device) -> torch.dtype:
     """The dtype of ``precision``; one clear error if it is unknown or ``device`` cannot run it.
 
-    bf16 runs on CPUs and on GPUs that support it, fp16 on CUDA and MPS.
+    bf16 runs on CPUs and on CUDA GPUs of compute capability 8.0 or more (the GPU ``device``
+    names, not the current one; older GPUs only emulate bf16); fp16 on CUDA and MPS.
     """
     if precision not in _DTYPES:
         raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision == "fp16" and device.type not in ("cuda", "mps"):
         raise InputError(f"precision 'fp16' needs a CUDA or MPS device (got {device.type}); use 'bf16' or 'fp32'")
-    if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
-        raise InputError("precision 'bf16' is not supported by this GPU; use 'fp16' or 'fp32'")
+    if precision == "bf16" and device.type == "cuda":
+        capability = torch.cuda.get_device_capability(device)
+        if tuple(capability) < BF16_CAPABILITY:
+            raise InputError(
+                f"precision 'bf16' needs a GPU of compute capability 8.0 or more (Ampere and later); {device} has "
+                f"{capability[0]}.{capability[1]} and would only emulate it; use 'fp16' or 'fp32'"
+            )
     if precision == "bf16" and device.type == "mps":
         raise InputError("precision 'bf16' is not supported on MPS; use 'fp16' or 'fp32'")
     return _DTYPES[precision]
@@ -41,3 +55,49 @@ def autocast(precision: str, device: torch.device) -> AbstractContextManager[obj
     if dtype == torch.float32:
         return nullcontext()
     return torch.autocast(device.type, dtype=dtype)
+
+
+@contextmanager
+def arithmetic(precision: str, device: torch.device, *, allow_tf32: bool = False) -> Iterator[None]:
+    """:func:`autocast`, plus on CUDA the math flags that make ``precision`` what it says.
+
+    fp32: TF32 off for cuDNN convolutions and cuBLAS matrix products, unless ``allow_tf32``
+    (then PyTorch's settings stay as they are). fp16 and bf16: cuBLAS's reduced-precision
+    reductions off, so products add up in float32. The global flags are restored on exit.
+    """
+    with ExitStack() as stack:
+        if device.type == "cuda":
+            dtype = check_precision(precision, device)
+            if dtype == torch.float32 and not allow_tf32:
+                stack.enter_context(_tf32_off())
+            elif dtype == torch.float16:
+                stack.enter_context(_flag(torch.backends.cuda.matmul, "allow_fp16_reduced_precision_reduction", False))
+            elif dtype == torch.bfloat16:
+                stack.enter_context(_flag(torch.backends.cuda.matmul, "allow_bf16_reduced_precision_reduction", False))
+        stack.enter_context(autocast(precision, device))
+        yield
+
+
+@contextmanager
+def _tf32_off() -> Iterator[None]:
+    """TF32 off for cuDNN convolutions and cuBLAS matrix products: per operator through
+    ``fp32_precision`` where PyTorch has it (2.9 and later, where reading a legacy flag after
+    the new API was used raises), else through the legacy ``allow_tf32`` flags."""
+    convolutions = getattr(torch.backends.cudnn, "conv", None)
+    if convolutions is not None and hasattr(torch.backends.cuda.matmul, "fp32_precision"):
+        with _flag(convolutions, "fp32_precision", "ieee"), _flag(torch.backends.cuda.matmul, "fp32_precision", "ieee"):
+            yield
+    else:
+        with _flag(torch.backends.cudnn, "allow_tf32", False), _flag(torch.backends.cuda.matmul, "allow_tf32", False):
+            yield
+
+
+@contextmanager
+def _flag(owner: object, name: str, value: object) -> Iterator[None]:
+    """``owner.name = value`` inside the block, its previous value restored after."""
+    previous = getattr(owner, name)
+    setattr(owner, name, value)
+    try:
+        yield
+    finally:
+        setattr(owner, name, previous)

@@ -17,8 +17,8 @@ from torch import Tensor
 
 from .flow.base import FlowBackend, check_flow_output
 from .network import BiDAStereoNet
-from .ops import Padding
-from .precision import autocast
+from .ops import Padding, owned
+from .precision import arithmetic
 from .schedule import Schedule, Window
 
 
@@ -30,6 +30,7 @@ class WindowOptions:
     share_between_windows: bool  # reuse features and flows of shared frames (stream schedule)
     carry_state: bool  # start shared frames from the previous window's motion state
     precision: str = "fp32"  # arithmetic of the networks (bidastereo.precision); outputs are float32
+    allow_tf32: bool = False  # fp32 on CUDA: let cuDNN and cuBLAS use TF32 (not the exact function)
     frames_per_batch: int = 8  # frames encoded together by the feature network
 
 
@@ -63,7 +64,8 @@ class _WindowRunner:
         self.images[index] = (self.padding.pad(left), self.padding.pad(right))
 
     def forget_before(self, frame: int | None) -> None:
-        """Drop everything about frames before ``frame`` (``None``: everything)."""
+        """Drop everything about frames before ``frame`` (``None``: everything); what is kept is
+        copied out of the window's batches, which would otherwise stay alive for its sake."""
         for cache in (self.images, self.features, self.states):
             for key in [k for k in cache if frame is None or k < frame]:
                 del cache[key]
@@ -71,20 +73,29 @@ class _WindowRunner:
             del self.flows[key]
         if frame is None:
             self.flow.reset()
+        for cache in (self.features, self.flows):
+            for key, pair in cache.items():
+                cache[key] = (owned(pair[0]), owned(pair[1]))
+        for key, state in self.states.items():
+            self.states[key] = owned(state)
 
     @torch.inference_mode()
-    def run(self, window: Window) -> Tensor:
-        """The window's disparities ``[len(window), H, W]`` (float32, CPU, cropped)."""
+    def run(self, window: Window, *, refine: bool = True) -> Tensor | None:
+        """The window's disparities ``[len(window), H, W]`` (float32, CPU, cropped); with
+        ``refine=False`` only the features and flows the next window reuses, in the batches a
+        full run computes them in, and ``None``."""
         frames = window.frames
         if not self.options.share_between_windows:
             self.features.clear()
             self.flows.clear()
             self.flow.reset()
-        with autocast(self.options.precision, self.device):
+        with arithmetic(self.options.precision, self.device, allow_tf32=self.options.allow_tf32):
             self._encode([f for f in dict.fromkeys(frames) if f not in self.features])
+            forward, backward = self._pair_flows(frames)
+            if not refine:
+                return None
             left = torch.cat([self.features[f][0] for f in frames])
             right = torch.cat([self.features[f][1] for f in frames])
-            forward, backward = self._pair_flows(frames)
             initial_state = self._initial_state(frames, left.shape[-2:])
             output = self.network.refine(
                 left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state
@@ -146,6 +157,7 @@ def run_schedule(
     padding_for: Callable[[int, int], Padding],
     motion_states: Mapping[int, Mapping[int, Tensor]] | None = None,
     on_motion_states: MotionStateCallback | None = None,
+    refine_from: int = 0,
 ) -> Iterator[tuple[int, Tensor]]:
     """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
 
@@ -155,11 +167,17 @@ def run_schedule(
     that starts from carried states, with the window's first frame and ``{frame: state}``;
     ``motion_states`` maps a window's first frame to such states, which replace the carried
     ones when that window runs (an exact restart of a run from its stored states).
+    Windows that start before frame ``refine_from`` only compute the features and flows that
+    later windows reuse, and emit nothing; the first window after them emits from its first
+    frame on, as the first window of a video does. That is the warm-up of a run that restarts a
+    video in its middle (:mod:`bidastereo.jobs`): it costs the encoder and the flow, not the
+    refinement.
     """
     flow.reset()  # nothing of an earlier (perhaps abandoned) stream carries over
     runner: _WindowRunner | None = None
     read, total = 0, None
     index, previous, previous_output = 0, None, None
+    after_warmup = False  # whether `previous` follows warm-up windows, which emitted nothing
     while True:
         while total is None and read < schedule.frames_required(index):
             pair = next(pairs, None)
@@ -174,11 +192,17 @@ def run_schedule(
             read += 1
         current = schedule.window(index, total)
         if previous is not None:
-            for position in schedule.emitted(previous, current, total):
+            emitted = schedule.emitted(previous, current, total)
+            for position in range(0 if after_warmup else emitted.start, emitted.stop):
                 yield previous.frames[position], previous_output[position]
         if current is None:
             runner.forget_before(None)
             return
         runner.forget_before(current.start)
-        previous, previous_output = current, runner.run(current)
+        if current.start < refine_from:
+            runner.run(current, refine=False)
+            previous, after_warmup = None, True
+        else:
+            after_warmup = after_warmup and previous is None
+            previous, previous_output = current, runner.run(current)
         index += 1

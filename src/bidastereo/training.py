@@ -403,6 +403,11 @@ class Trainer:
         self.recipe = recipe
         self.folder = Path(folder)
         self.device = torch.device(device)
+        if self.device.type == "mps":
+            raise InputError(
+                "training on MPS is not supported: PyTorch has no MPS backward of grid_sampler_2d (the warps and "
+                "the correlation sampling); train on CUDA or the CPU"
+            )
         if recipe.precision == "fp16" and self.device.type != "cuda":  # its loss scaler is CUDA's
             raise InputError(f"training in precision 'fp16' needs a CUDA device (got {self.device.type}); use 'bf16' or 'fp32'")
         autocast(recipe.precision, self.device)  # fail now, not at the first step
@@ -462,7 +467,8 @@ class Trainer:
         if not path.exists():
             return state
         try:
-            saved = torch.load(path, map_location=self.device, weights_only=False)
+            # Onto the CPU (the RNG setters take CPU tensors); load_state_dict copies the rest to the device.
+            saved = torch.load(path, map_location="cpu", weights_only=False)
         except Exception as error:  # a truncated file from a killed writer cannot exist (atomic), but a foreign one can
             raise CheckpointError(f"cannot read training checkpoint {str(path)!r}: {error}") from None
         saved_recipe = saved.get("recipe") if isinstance(saved, dict) else None
@@ -480,7 +486,7 @@ class Trainer:
         state.step = saved["step"]
         state.best_validation_epe = saved["best_validation_epe"]
         state.elapsed_seconds = saved.get("elapsed_seconds", 0.0)
-        torch.set_rng_state(saved["torch_rng"])
+        _restore_rng_states(saved, self.device)
         _truncate_log(self.folder / LOG_NAME, state.step)
         logger.info("resumed %s at step %d", path, state.step)
         return state
@@ -500,7 +506,7 @@ class Trainer:
                 "scaler": self.scaler.state_dict(),
                 "best_validation_epe": state.best_validation_epe,
                 "elapsed_seconds": state.elapsed_seconds,
-                "torch_rng": torch.get_rng_state(),
+                **_rng_states(self.device),
             },
             output.temporary_path,
             )
@@ -514,14 +520,14 @@ class Trainer:
         state.network.train()
         with autocast(recipe.precision, self.device):
             loss, epe = batch_loss(state.network, self.backend, batch, recipe)
-        if not torch.isfinite(loss):
+        if not torch.isfinite(loss) and not self.scaler.is_enabled():  # fp16's scaler skips such a step itself
             raise FloatingPointError(f"training loss became {float(loss.detach())} at step {state.step}; lower the learning rate")
         state.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.unscale_(state.optimizer)
         grad_norm = torch.nn.utils.clip_grad_norm_(state.network.parameters(), recipe.clip_grad)
-        # A non-finite gradient (fp16 overflow, or a backend fault such as oneDNN's bf16 temporal
-        # convolutions on windows shorter than their kernel) is skipped, not applied.
+        # A non-finite gradient (an fp16 overflow, in the loss or after it, or a backend fault such as
+        # oneDNN's bf16 temporal convolutions on windows shorter than their kernel) is skipped, not applied.
         finite = bool(torch.isfinite(grad_norm))
         if finite or self.scaler.is_enabled():
             self.scaler.step(state.optimizer)  # the fp16 scaler skips non-finite steps itself
@@ -579,6 +585,21 @@ class Trainer:
         finally:
             bar.close()
         return state
+
+
+def _rng_states(device: torch.device) -> dict[str, Tensor]:
+    """The random number generators a checkpoint saves: the CPU's, and on CUDA the training GPU's."""
+    states = {"torch_rng": torch.get_rng_state()}
+    if device.type == "cuda":
+        states["cuda_rng"] = torch.cuda.get_rng_state(device)
+    return states
+
+
+def _restore_rng_states(saved: dict, device: torch.device) -> None:
+    """Set the generators :func:`_rng_states` saved (read onto the CPU: the setters take CPU tensors)."""
+    torch.set_rng_state(saved["torch_rng"])
+    if device.type == "cuda" and "cuda_rng" in saved:
+        torch.cuda.set_rng_state(saved["cuda_rng"], device)
 
 
 def _truncate_log(path: Path, step: int) -> None:

@@ -12,6 +12,7 @@ import torch
 from model_helpers import tiny_config
 
 from bidastereo.flow import RAFTFlow, check_flow_output
+from bidastereo.memory import raft_batch_bytes
 from bidastereo.network import RAFT
 from bidastereo.ops import resize_flow
 
@@ -99,3 +100,60 @@ def test_cached_encodings_are_not_reused_for_another_video(raft, frames):
     expected_forward, expected_backward = plain_flows(raft, other, [1])
     assert_same(forward, expected_forward)
     assert_same(backward, expected_backward)
+
+
+# --------------------------------------------------------------------------------- memory
+@pytest.fixture()
+def refined(raft, monkeypatch) -> list[int]:
+    """The number of flows in each call of ``raft.refine``, as they happen."""
+    sizes: list[int] = []
+    real = raft.refine
+
+    def counting(source, pyramid, iters=None):
+        sizes.append(source.features.shape[0])
+        return real(source, pyramid, iters)
+
+    monkeypatch.setattr(raft, "refine", counting)
+    return sizes
+
+
+def test_the_two_directions_of_a_batch_are_refined_one_after_the_other(raft, frames, refined):
+    """Not concatenated: a batch's volume and its transposed copy are never pyramids together."""
+    forward, backward = RAFTFlow(raft, pairs_per_batch=3).compute(frames, [0, 1, 2, 3])
+    assert refined == [3, 3, 1, 1]
+    expected_forward, expected_backward = plain_flows(raft, frames, [0, 1, 2, 3])
+    assert_same(forward, expected_forward)
+    assert_same(backward, expected_backward)
+
+
+def test_max_memory_bounds_the_pairs_of_a_batch(raft, frames, refined):
+    two_pairs = raft_batch_bytes(128, 160, 2, raft.config)
+    bounded = RAFTFlow(raft, max_memory=two_pairs).compute(frames, [0, 1, 2, 3])
+    assert refined == [2, 2, 2, 2]
+    refined.clear()
+    RAFTFlow(raft, max_memory=1).compute(frames, [0, 1])  # less than one pair needs: one at a time
+    assert refined == [1, 1, 1, 1]
+    expected = plain_flows(raft, frames, [0, 1, 2, 3])
+    assert_same(bounded[0], expected[0])
+    assert_same(bounded[1], expected[1])
+    with pytest.raises(ValueError, match="max_memory must be a positive number of bytes"):
+        RAFTFlow(raft, max_memory=0)
+
+
+def test_without_max_memory_the_batch_fits_the_memory_the_device_has_free(raft, frames, refined, monkeypatch):
+    from bidastereo.flow import raft as module
+
+    free = raft_batch_bytes(128, 160, 3, raft.config) / module.FREE_MEMORY_SHARE
+    monkeypatch.setattr(module, "available_memory", lambda device: int(free))
+    RAFTFlow(raft).compute(frames, [0, 1, 2, 3])
+    assert refined == [3, 3, 1, 1]
+
+
+def test_cached_encodings_hold_only_their_own_frame(raft, frames):
+    """A slice of a batch would keep the whole batch (every frame of the call) alive."""
+    backend = RAFTFlow(raft, cached_frames=2)
+    backend.compute(frames, [0, 1, 2, 3], frame_ids=list(range(5)))
+    assert list(backend._encodings) == [3, 4]
+    for image, encoding in backend._encodings.values():
+        for tensor in (image, encoding.features, encoding.hidden, encoding.context):
+            assert tensor.untyped_storage().nbytes() == tensor.numel() * tensor.element_size()

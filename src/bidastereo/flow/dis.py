@@ -105,7 +105,13 @@ class DISFlow(FlowBackend):
         empty = torch.empty(0, 2, height // 4, width // 4, dtype=torch.float32)
         forward = torch.stack([flows[0] for flows in results]) if results else empty
         backward = torch.stack([flows[1] for flows in results]) if results else empty
-        return forward.to(frames.device), backward.to(frames.device)
+        if frames.device.type == "cpu":
+            return forward, backward
+        # One copy up for both directions; to a GPU from pinned memory, which does not wait for it.
+        both = torch.stack((forward, backward))
+        if frames.device.type == "cuda":
+            return tuple(both.pin_memory().to(frames.device, non_blocking=True).unbind())
+        return tuple(both.to(frames.device).unbind())
 
     def _compute_pairs(self, frames: Tensor, pairs: Sequence[int]) -> list[tuple[Tensor, Tensor]]:
         """Run DIS both ways on each pair; return CPU ``([2, H/4, W/4], [2, H/4, W/4])`` per pair."""

@@ -1,8 +1,9 @@
 """The paper's flow backend: RAFT on the right view, as the released checkpoints were trained.
 
-All ``2 (T - 1)`` flows of a chunk are computed in batches; every frame is encoded once (both
-directions of a pair share it, and with ``frame_ids`` so do consecutive calls), and the
-correlation volume of ``b -> a`` is the transpose of that of ``a -> b``.
+All ``2 (T - 1)`` flows of a chunk are computed in batches of pairs sized to the memory free;
+every frame is encoded once (both directions of a pair share it, and with ``frame_ids`` so do
+consecutive calls), and the correlation volume of ``b -> a`` is the transpose of that of
+``a -> b``, copied only once the pyramid of ``a -> b`` is gone.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ import torch
 from torch import Tensor
 
 from ..errors import ShapeError
+from ..memory import FREE_MEMORY_SHARE, available_memory, raft_pairs_that_fit
 from ..network.raft import RAFT, CorrelationPyramid, EncodedFrames
-from ..ops import resize, resize_flow
+from ..ops import owned, resize, resize_flow
 from ..typing import Images, QuarterFlows
 from .base import FlowBackend
 
@@ -24,24 +26,38 @@ class RAFTFlow(FlowBackend):
     """RAFT flows brought to 1/4 resolution (``0.25 * interp(f, (H/4, W/4))``, spec section 1).
 
     ``pairs_per_batch`` bounds how many pairs are refined together (each pair is two flows):
-    larger is faster on a GPU and costs memory ``~ pairs * (H W / 64)^2`` for the volumes.
-    ``cached_frames`` is how many frame encodings are kept between calls, under their
-    ``frame_ids``; an entry is reused only for the same pixels, so one backend can serve several
-    interleaved videos. ``scale`` < 1 runs RAFT on frames resized by that factor (sides rounded
-    to multiples of 8, at least 128 px or the frame's side) for speed: ``scale=0.5`` costs about
-    a quarter of the time, and the flows lose detail (docs/precision.md).
+    larger is faster on a GPU for small frames and costs ``8 (H W / 64)^2`` bytes a pair for the
+    correlation volumes (:func:`bidastereo.memory.raft_batch_bytes`), so a batch holds fewer when
+    more would not fit in ``max_memory`` bytes (default: 80% of what the device has free at the
+    call, :func:`bidastereo.memory.available_memory`). ``cached_frames`` is how many frame
+    encodings are kept between calls, under their ``frame_ids``; an entry is reused only for the
+    same pixels, so one backend can serve several interleaved videos. ``scale`` < 1 runs RAFT on
+    frames resized by that factor (sides rounded to multiples of 8, at least 128 px or the
+    frame's side) for speed: ``scale=0.5`` costs about a quarter of the time (and a sixteenth of
+    the volumes' memory), and the flows lose detail (docs/precision.md).
     """
 
     name = "raft"
 
-    def __init__(self, network: RAFT, *, pairs_per_batch: int = 4, cached_frames: int = 2, scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        network: RAFT,
+        *,
+        pairs_per_batch: int = 4,
+        max_memory: int | None = None,
+        cached_frames: int = 2,
+        scale: float = 1.0,
+    ) -> None:
         if pairs_per_batch < 1:
             raise ValueError(f"pairs_per_batch must be at least 1, got {pairs_per_batch}")
+        if max_memory is not None and max_memory < 1:
+            raise ValueError(f"max_memory must be a positive number of bytes, got {max_memory}")
         if not 0 < scale <= 1:
             raise ValueError(f"scale must be in (0, 1], got {scale}")
         self.network = network.eval()
         self.scale = scale
         self.pairs_per_batch = pairs_per_batch
+        self.max_memory = max_memory
         self.cached_frames = cached_frames
         self._encodings: OrderedDict[int, tuple[Tensor, EncodedFrames]] = OrderedDict()  # id -> (image, encoding)
         #: Frames encoded so far (for tests and profiling: shows that caching works).
@@ -72,19 +88,31 @@ class RAFTFlow(FlowBackend):
             empty = frames.new_zeros((0, 2, *size))
             return empty, empty.clone()
         encoded = self._encode(frames, sorted({i for p in pairs for i in (p, p + 1)}), frame_ids)
+        per_batch = self._pairs_that_fit(encoded[pairs[0]].features, frames.device)
         forward, backward = [], []
-        for start in range(0, len(pairs), self.pairs_per_batch):
-            batch = pairs[start : start + self.pairs_per_batch]
+        for start in range(0, len(pairs), per_batch):
+            batch = pairs[start : start + per_batch]
             first = _stack([encoded[i] for i in batch])
             second = _stack([encoded[i + 1] for i in batch])
             volume = CorrelationPyramid.volume(first.features, second.features)  # first -> second
-            reverse = volume.permute(0, 3, 4, 1, 2)  # second -> first: the same dot products
-            sources = _stack([first, second])
-            pyramid = self.network.pyramid(torch.cat([volume, reverse]))
-            flows = _to_quarter_grid(self.network.refine(sources, pyramid), size)
-            backward.append(flows[: len(batch)])  # RAFT(R[i], R[i+1])
-            forward.append(flows[len(batch) :])  # RAFT(R[i+1], R[i])
+            flows = self.network.refine(first, self.network.pyramid(volume))
+            backward.append(_to_quarter_grid(flows, size))  # RAFT(R[i], R[i+1])
+            # second -> first: the same dot products, transposed; copied now that the first pyramid is gone.
+            pyramid = self.network.pyramid(volume.permute(0, 3, 4, 1, 2))
+            del volume  # the transposed copy replaces it
+            forward.append(_to_quarter_grid(self.network.refine(second, pyramid), size))  # RAFT(R[i+1], R[i])
+            del pyramid  # before the next batch's volume
         return torch.cat(forward).float(), torch.cat(backward).float()
+
+    def _pairs_that_fit(self, features: Tensor, device: torch.device) -> int:
+        """Pairs per batch: ``pairs_per_batch``, or fewer where their volumes would not fit."""
+        budget = self.max_memory
+        if budget is None:
+            free = available_memory(device)
+            budget = None if free is None else int(FREE_MEMORY_SHARE * free)
+        rate = self.network.config.upsample_rate
+        height, width = rate * features.shape[-2], rate * features.shape[-1]
+        return raft_pairs_that_fit(height, width, budget, most=self.pairs_per_batch, config=self.network.config)
 
     def _encode(self, frames: Tensor, needed: list[int], frame_ids: Sequence[int] | None) -> dict[int, EncodedFrames]:
         """Encodings of the needed frame positions, from the cache where ``frame_ids`` allow."""
@@ -108,6 +136,9 @@ class RAFTFlow(FlowBackend):
                 self._encodings.move_to_end(frame_ids[position])
             while len(self._encodings) > self.cached_frames:
                 self._encodings.popitem(last=False)
+            for key, (image, encoding) in self._encodings.items():  # slices would keep whole batches alive
+                parts = (encoding.features, encoding.hidden, encoding.context)
+                self._encodings[key] = (owned(image), EncodedFrames(*map(owned, parts)))
         return found
 
     def _resized(self, frames: Tensor) -> Tensor:

@@ -44,10 +44,18 @@ class CorrelationPyramid:
 
     @staticmethod
     def volume(source: Tensor, target: Tensor) -> Tensor:
-        """``[N, C, h, w] x [N, C, h, w] -> [N, h, w, h, w]``, scaled by ``1 / sqrt(C)``."""
+        """``[N, C, h, w] x [N, C, h, w] -> [N, h, w, h, w]``, scaled by ``1 / sqrt(C)``.
+
+        In fp16 the source is scaled before the product instead of the sum after it: a sum of C
+        products can pass fp16's largest value (65504) where the scaled one does not.
+        """
         batch, channels, height, width = source.shape
+        scaled_first = _product_dtype(source) == torch.float16
+        if scaled_first:
+            source = source / math.sqrt(channels)
         corr = torch.matmul(source.flatten(2).transpose(1, 2), target.flatten(2))
-        return corr.view(batch, height, width, height, width) / math.sqrt(channels)
+        corr = corr.view(batch, height, width, height, width)
+        return corr if scaled_first else corr.div_(math.sqrt(channels))  # in place: one volume in memory, not two
 
     def lookup(self, coords: Tensor) -> Tensor:
         """Sample every level around ``coords [N, 2, h, w]`` (1/8 pixels) -> ``[N, levels*(2r+1)^2, h, w]``."""
@@ -58,6 +66,12 @@ class CorrelationPyramid:
             sampled = bilinear_sample(level, points)  # [N*h*w, 1, 2r+1, 2r+1]
             samples.append(sampled.view(self.batch, self.height, self.width, -1))
         return torch.cat(samples, dim=-1).permute(0, 3, 1, 2).contiguous()
+
+
+def _product_dtype(x: Tensor) -> torch.dtype:
+    """The type a matrix product of ``x`` runs in: autocast's, where it is on."""
+    device = x.device.type
+    return torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else x.dtype
 
 
 class MotionEncoder(nn.Module):

@@ -71,9 +71,10 @@ class SeparableConvGRU3D(nn.Module):
                 self.add_module(f"conv{gate}{suffix}", nn.Conv3d(channels, hidden_dim, size, padding=pad))
 
     def forward(self, hidden: Tensor, x: Tensor) -> Tensor:
-        if hidden.dtype in (torch.bfloat16, torch.float16):
+        if hidden.dtype in (torch.bfloat16, torch.float16) and hidden.device.type == "cpu":
             # oneDNN's reduced-type 3D convolutions run ~1.25x faster on channels-last inputs (the
             # temporal ones 2.3x); float32 keeps the default layout and with it the exact sums.
+            # Measured on CPUs only: other devices keep the default layout.
             hidden = hidden.contiguous(memory_format=torch.channels_last_3d)
             x = x.contiguous(memory_format=torch.channels_last_3d)
         for suffix in ("1", "2", "3"):  # horizontal, vertical, temporal
