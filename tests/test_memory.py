@@ -3,6 +3,9 @@ the free memory of each device, and caches that hold only what they need."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -13,7 +16,7 @@ from model_helpers import random_clip, tiny_config, tiny_model
 from bidastereo.config import BiDAStereoConfig
 from bidastereo.flow import RAFTFlow
 from bidastereo.memory import available_memory, raft_batch_bytes, raft_pairs_that_fit, stereo_window_bytes
-from bidastereo.network import RAFT, BiDAStereoNet
+from bidastereo.network import RAFT
 
 GPU_DOC = Path(__file__).resolve().parents[1] / "docs" / "gpu.md"
 RESOLUTIONS = [("540p", 544, 960), ("720p", 736, 1280), ("1080p", 1088, 1920), ("1440p", 1440, 2560), ("2160p (4K)", 2176, 3840)]
@@ -56,24 +59,38 @@ def test_a_raft_batch_needs_what_the_estimate_says():
     assert 0.9 < live.peak / estimate < 1.15, (live.peak, estimate)
 
 
+_STEREO_WINDOW_PEAK = """
+import sys, torch
+sys.path.insert(0, {tests!r})
+from live_bytes import LiveBytes
+from bidastereo.config import BiDAStereoConfig
+from bidastereo.network import BiDAStereoNet
+from bidastereo.precision import autocast
+torch.manual_seed(0)
+network = BiDAStereoNet(BiDAStereoConfig.compact()).eval()
+frames, height, width = 5, 128, 160
+with torch.inference_mode(), autocast({precision!r}, torch.device("cpu")):
+    features = network.encode(torch.rand(2 * frames, 3, height, width) * 255)
+    flows = torch.randn(frames - 1, 2, height // 4, width // 4)
+    with LiveBytes() as live:
+        network.refine(features[:frames], features[frames:], flows, flows, frames, 2)
+print(live.peak)
+"""
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_a_stereo_window_needs_what_the_estimate_says(precision):
     """Measured on the CPU, every tensor counted (not a convolution's working memory): 1.00 of the
     estimate in fp32 and 1.07 in bf16 (the compact network, 128x160, 5 frames); 0.99 and 1.06 with
-    the full network at 128x160 and 4 frames."""
-    from bidastereo.precision import autocast
-
-    torch.manual_seed(0)
-    config = BiDAStereoConfig.compact()
-    network = BiDAStereoNet(config).eval()
-    frames, height, width = 5, 128, 160
-    with torch.inference_mode(), autocast(precision, torch.device("cpu")):
-        features = network.encode(torch.rand(2 * frames, 3, height, width) * 255)
-        flows = torch.randn(frames - 1, 2, height // 4, width // 4)
-        with LiveBytes() as live:
-            network.refine(features[:frames], features[frames:], flows, flows, frames, 2)
-    estimate = stereo_window_bytes(height, width, frames, precision, config)
-    assert 0.9 < live.peak / estimate < 1.2, (live.peak, estimate)
+    the full network at 128x160 and 4 frames. In a fresh process without the run-time type
+    checker, whose wrappers keep tensors alive longer (1.32 in bf16 with it)."""
+    environment = {key: value for key, value in os.environ.items() if key != "BIDASTEREO_TYPECHECK"}
+    script = _STEREO_WINDOW_PEAK.format(tests=str(Path(__file__).parent), precision=precision)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=environment, timeout=600)
+    assert result.returncode == 0, result.stderr
+    peak = int(result.stdout.split()[-1])
+    estimate = stereo_window_bytes(128, 160, 5, precision, BiDAStereoConfig.compact())
+    assert 0.9 < peak / estimate < 1.2, (peak, estimate)
 
 
 def test_the_estimates_grow_as_the_shapes_say():

@@ -141,7 +141,9 @@ def test_warm_up_windows_fill_the_caches_without_refining_and_the_next_window_is
         assert torch.equal(disparity, whole[restart + index]), restart + index
 
 
-@pytest.mark.parametrize("value", [-1, 1.5, True, "4"])
+@pytest.mark.parametrize(
+    "value", [-1, True, pytest.param(1.5, marks=pytest.mark.outside_annotations), pytest.param("4", marks=pytest.mark.outside_annotations)]
+)
 def test_refine_from_must_be_a_frame_index(value):
     model = tiny_model()
     left, right = random_clip(3)
