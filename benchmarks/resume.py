@@ -92,6 +92,9 @@ def main() -> None:
         folder = Path(temporary)
         save_clip(generate_clip(7, SceneOptions(height=args.height, width=args.width, frames=args.frames)), folder / "clip")
         rows = [measure(folder / "clip", folder, args, carry_state) for carry_state in (False, True)]
+    import torch
+
+    torch.set_num_threads(args.threads)  # the runs' thread count, so that the machine line names it
     machine = describe_machine()
     print(format_machine(machine))
     print("carry_state  killed at  refined (share)  warmed up  resume s / full s  files equal")
