@@ -27,7 +27,7 @@ def frames(count: int, chunk: int = 8) -> Iterator[tuple[np.ndarray, np.ndarray]
 def main(count: int) -> None:
     model = StereoVideoModel.from_pretrained("bidastereo-compact", device="cpu")
     pairs = (pair for _, pair in zip(range(count), frames(count)))  # exactly `count` pairs, read lazily
-    # Settings left out are the checkpoint's (window 5, overlap 1 for this model); a frame's output
+    # Settings left out are the checkpoint's (window 10, overlap 2 for this model); a frame's output
     # lags its input by up to `schedule.latency` frames, since bidirectional alignment needs future frames.
     for index, disparity in model.stream(pairs):  # (frame index, [H, W] float32 disparity), in order
         print(f"frame {index:4d}: median disparity {float(disparity.median()):6.2f} px")

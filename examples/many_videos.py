@@ -25,7 +25,7 @@ def main(root: Path) -> None:
                 clip / "left", clip / "right", root / f"out{number}", "bidastereo-compact",
                 outputs=OutputOptions(formats=("npy", "png16")),
                 existing="resume",  # a second run does only what is missing
-                threads=1,  # the same thread count gives the same bits alone or on a worker
+                threads=1,  # as `predict --threads 1`: float sums split the same way (docs/distributed.md)
             )  # fmt: skip
         )
     if importlib.util.find_spec("ray") is not None:  # pip install "bidastereo[ray]"

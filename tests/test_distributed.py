@@ -272,10 +272,13 @@ def test_gpus_per_task_is_auto_on_the_command_line_and_the_summary_names_each_jo
     assert parser.parse_args([*common, "--gpus-per-task", "0.5"]).gpus_per_task == 0.5
     with pytest.raises(SystemExit):
         parser.parse_args([*common, "--gpus-per-task", "many"])
-    results = [JobResult(gpu_job(None), frames=5, devices=("cuda",)), JobResult(gpu_job(None), status="failed", error="bad")]
+    results = [
+        JobResult(gpu_job(None), frames=5, devices=("cuda",), threads=(2,)),
+        JobResult(gpu_job(None), status="failed", error="bad"),
+    ]
     table = summary_table(results)
     assert table.splitlines()[:3] == [
-        "job   frames   seconds  device  status",
-        "o          5       0.0  cuda    done",
-        "o          0       0.0  -       failed: bad",
+        "job   frames   seconds  device  threads  status",
+        "o          5       0.0  cuda          2  done",
+        "o          0       0.0  -             -  failed: bad",
     ]

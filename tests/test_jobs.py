@@ -2,7 +2,8 @@
 resume after ``kill -9`` restarts where the run stopped, with files equal to an uninterrupted run's
 bit for bit, for both values of ``carry_state``.
 
-Runs use the packaged ``bidastereo-compact`` on a synthetic clip of 64x64 (window 5, overlap 1).
+Runs use the packaged ``bidastereo-compact`` on a synthetic clip of 64x64, with window 5 and
+overlap 1 given (windows every 4 frames, whatever the checkpoint recommends).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ from bidastereo.schedule import make_schedule, plan
 from bidastereo.synthetic import SceneOptions, generate_clip, save_clip
 
 FRAMES = 40
+#: The windows of every run here: given, so that the frame arithmetic holds for any shipped file.
+WINDOWS = NetworkSettings(window=5, overlap=1)
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +58,8 @@ def predict_command(clip: Path, out: Path, carry_state: bool, *extra: str) -> li
     flag = "--carry-state" if carry_state else "--no-carry-state"
     return [
         sys.executable, "-m", "bidastereo", "predict", str(clip / "left"), str(clip / "right"),
-        "--checkpoint", "bidastereo-compact", "--out", str(out), "--device", "cpu", "--threads", "1", flag, *extra,
+        "--checkpoint", "bidastereo-compact", "--out", str(out), "--device", "cpu", "--threads", "1", flag,
+        "--window", str(WINDOWS.window), "--overlap", str(WINDOWS.overlap), *extra,
     ]  # fmt: skip
 
 
@@ -108,7 +112,7 @@ def test_a_killed_run_resumes_where_it_stopped_and_equals_an_uninterrupted_run(
 def test_a_frame_range_writes_those_frames_equal_to_the_whole_run(
     clip: Path, compact: StereoVideoModel, tmp_path: Path
 ):
-    job = PredictionJob(clip / "left", clip / "right", tmp_path / "whole", "bidastereo-compact", threads=1)
+    job = PredictionJob(clip / "left", clip / "right", tmp_path / "whole", "bidastereo-compact", network=WINDOWS, threads=1)
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
@@ -117,7 +121,8 @@ def test_a_frame_range_writes_those_frames_equal_to_the_whole_run(
     finally:
         torch.set_num_threads(threads)
     part = PredictionJob(
-        clip / "left", clip / "right", tmp_path / "part", "bidastereo-compact", frames=range(21, 29), threads=1
+        clip / "left", clip / "right", tmp_path / "part", "bidastereo-compact", network=WINDOWS, frames=range(21, 29),
+        threads=1,
     )
     report = run_prediction(part, compact)
     assert report.frames_written == 8 and report.start > 0 and report.frames_computed < FRAMES
@@ -153,7 +158,7 @@ def test_everything_is_checked_before_the_model_is_built_or_a_file_written(
 
 
 def test_resume_of_a_complete_folder_computes_nothing(clip: Path, compact: StereoVideoModel, tmp_path: Path):
-    job = PredictionJob(clip / "left", clip / "right", tmp_path / "out", "bidastereo-compact", frames=range(0, 4))
+    job = PredictionJob(clip / "left", clip / "right", tmp_path / "out", "bidastereo-compact", network=WINDOWS, frames=range(0, 4))
     run_prediction(job, compact)
     again = run_prediction(PredictionJob(**{**job.__dict__, "existing": "resume"}), compact)
     assert again.complete and again.frames_computed == 0
@@ -167,12 +172,12 @@ def test_a_carrying_resume_without_the_state_of_the_first_missing_window_starts_
     """A kill between writing a window's frames and storing the next window's state leaves no
     state for the window that emits the first missing frame: the resume refines from the latest
     window before it with a stored state, and its files are still the uninterrupted run's."""
-    network = NetworkSettings(carry_state=True)
+    network = NetworkSettings(window=WINDOWS.window, overlap=WINDOWS.overlap, carry_state=True)
     whole = PredictionJob(clip / "left", clip / "right", tmp_path / "whole", "bidastereo-compact", network=network, threads=1)
     run_prediction(whole, compact)
     out = tmp_path / "cut"
     shutil.copytree(tmp_path / "whole", out)
-    schedule = make_schedule("stream", 5, 1)  # the compact model's recommendation: windows every 4 frames
+    schedule = make_schedule("stream", WINDOWS.window, WINDOWS.overlap)  # windows every 4 frames
     steps = plan(schedule, FRAMES)
     first_missing = 33  # emitted by the window at 32, whose state the "killed" run did not store
     assert steps[8][0].start == 32 and 33 in [steps[8][0].frames[p] for p in steps[8][1]]

@@ -135,7 +135,8 @@ def predict(arguments: argparse.Namespace) -> int:
         else ""
     )
     print(
-        f"{report.frames_written} frames in {elapsed:.1f} s ({report.frames_written / elapsed:.2f} frames/s{computed}): "
+        f"{report.frames_written} frames in {elapsed:.1f} s ({report.frames_written / elapsed:.2f} frames/s on "
+        f"{report.threads} CPU threads{computed}): "
         f"wrote {report.files_written} files, kept {report.files_kept} existing, in '{arguments.out}'"
     )
     return 0

@@ -196,7 +196,9 @@ class JobResult:
     nothing was computed) or ``"failed"`` (``error`` says why); ``frames`` processed by its tasks,
     ``seconds`` they took (summed over tasks run in parallel); ``segments``: tasks it was cut
     into; ``model_loads``: how many of them had to load the model (each worker loads it once);
-    ``devices``: the devices its tasks ran on (``"cuda"`` is the worker's own GPU)."""
+    ``devices``: the devices its tasks ran on (``"cuda"`` is the worker's own GPU); ``threads``:
+    the torch CPU threads they ran with (the same job on the same count gives the same floats
+    as ``bidastereo predict --threads N``)."""
 
     job: PredictionJob
     status: Literal["done", "complete", "failed"] = "done"
@@ -206,6 +208,7 @@ class JobResult:
     model_loads: int = 0
     error: str | None = None
     devices: tuple[str, ...] = ()
+    threads: tuple[int, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -213,15 +216,20 @@ class JobResult:
 
 
 def summary_table(results: Sequence[JobResult]) -> str:
-    """One line per job (its output folder, frames, seconds, devices, status), then the totals."""
+    """One line per job (its output folder, frames, seconds, devices, threads, status), then the totals."""
     names = [str(result.job.out) for result in results]
     devices = [",".join(result.devices) or "-" for result in results]
+    threads = [",".join(map(str, result.threads)) or "-" for result in results]
     width = max([len("job"), *map(len, names)])
     device_width = max([len("device"), *map(len, devices)])
-    lines = [f"{'job':<{width}}  {'frames':>7}  {'seconds':>8}  {'device':<{device_width}}  status"]
-    for name, device, result in zip(names, devices, results):
+    threads_width = max([len("threads"), *map(len, threads)])
+    lines = [f"{'job':<{width}}  {'frames':>7}  {'seconds':>8}  {'device':<{device_width}}  {'threads':>{threads_width}}  status"]
+    for name, device, count, result in zip(names, devices, threads, results):
         status = f"failed: {result.error}" if result.status == "failed" else result.status
-        lines.append(f"{name:<{width}}  {result.frames:>7}  {result.seconds:>8.1f}  {device:<{device_width}}  {status}")
+        lines.append(
+            f"{name:<{width}}  {result.frames:>7}  {result.seconds:>8.1f}  {device:<{device_width}}  "
+            f"{count:>{threads_width}}  {status}"
+        )
     failed = sum(not result.ok for result in results)
     frames = sum(result.frames for result in results)
     lines.append(f"{len(results)} jobs: {len(results) - failed} succeeded, {failed} failed; {frames} frames computed")
@@ -324,6 +332,7 @@ class _TaskResult:
     seconds: float
     loaded_model: bool
     device: str
+    threads: int
 
 
 def _device_on_worker(device: str | None, gpus: Sequence[object]) -> str | None:
@@ -430,7 +439,9 @@ class _PredictionWorker:
 
         result = run_prediction(prepared, self._model, progress=report, segment=segment)
         logger.info("%s: %d frames on %s", job.out, result.frames_written, self._model.device)
-        return _TaskResult(result.frames_written, time.perf_counter() - started, loaded_model, str(self._model.device))
+        return _TaskResult(
+            result.frames_written, time.perf_counter() - started, loaded_model, str(self._model.device), result.threads
+        )
 
 
 def _extra_settings(job: PredictionJob, segment_frames: int | None) -> dict[str, object]:
@@ -622,6 +633,8 @@ class _Dispatcher:
                         result.seconds += value.seconds
                         result.model_loads += value.loaded_model
                         result.devices = tuple(dict.fromkeys([*result.devices, value.device]))
+                        if value.threads:
+                            result.threads = tuple(dict.fromkeys([*result.threads, value.threads]))
             report(ray.get(self.progress_counter.total.remote()), self.total_frames())
         finally:
             report(None, None)

@@ -166,7 +166,8 @@ class PredictionReport:
     ``files_written`` and ``files_kept`` (existing ones), ``start`` (the first frame the network
     ran on), ``seconds``; ``complete``: every output existed and nothing was computed;
     ``frames_warmed_up``: the frames before ``start`` of a restart's warm-up windows, which only
-    the encoder and the flow ran on."""
+    the encoder and the flow ran on; ``threads``: torch's CPU threads during the run (0 when
+    nothing was computed), which decide how float sums are split."""
 
     frames_computed: int
     frames_written: int
@@ -176,6 +177,7 @@ class PredictionReport:
     seconds: float
     complete: bool = False
     frames_warmed_up: int = 0
+    threads: int = 0
 
 
 @dataclass(frozen=True)
@@ -524,6 +526,7 @@ def run_prediction(
         logger.info("every output exists already in %s", job.out)
         return PredictionReport(0, 0, 0, 0, 0, time.perf_counter() - started, complete=True)
     with _torch_threads(job.threads):
+        threads = torch.get_num_threads()
         if model is None:
             model = load_model(prepared, progress=progress is not None and progress is not False)
         states = _MotionStateStore(job.out / MOTION_STATE_FOLDER, prepared.settings["carry_state"] and segment is None)
@@ -588,6 +591,7 @@ def run_prediction(
             run.start + refine_from,
             time.perf_counter() - started,
             frames_warmed_up=refine_from,
+            threads=threads,
         )
 
 
