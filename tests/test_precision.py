@@ -68,7 +68,8 @@ def test_bf16_output_is_float32_close_to_fp32_and_reported():
 @pytest.mark.golden
 @pytest.mark.slow
 def test_bf16_on_the_reference_weights_stays_within_a_few_hundredths_of_a_pixel(reference_model, golden_video):
-    """Measured on this CPU: max 0.031 px, mean 0.0054 px (official), 0.029 / 0.0052 (stream)."""
+    """Measured on an AMD EPYC (AVX-512 BF16, no AMX), torch 2.13.0: max 0.031 px, mean 0.0054 px
+    (official), 0.029 / 0.0052 (stream); docs/precision.md."""
     for schedule in ("official", "stream"):
         exact = reference_model.predict(golden_video["left"], golden_video["right"], iters=4, window=4, schedule=schedule)
         reduced = reference_model.predict(

@@ -174,4 +174,4 @@ def test_the_package_checks_its_annotations_in_a_users_process_when_asked():
 def test_asking_for_the_checker_without_beartype_is_one_clear_error():
     result = run_fresh("import bidastereo\n", typecheck=True, hide_beartype=True)
     assert result.returncode != 0
-    assert 'pip install "bidastereo[typecheck]"' in result.stderr.strip().splitlines()[-1]
+    assert 'pip install ".[typecheck]" in a checkout' in result.stderr.strip().splitlines()[-1]

@@ -7,7 +7,7 @@ Start with :class:`StereoVideoModel`::
 
 ``BIDASTEREO_TYPECHECK=1`` in the environment checks every annotated function of the package at
 run time, shapes and dtypes included (jaxtyping's import hook with beartype, installed here
-before any module of the package is imported; ``pip install "bidastereo[typecheck]"``).
+before any module of the package is imported; ``pip install ".[typecheck]"`` in a checkout).
 """
 
 import os as _os
@@ -18,7 +18,7 @@ if _os.environ.get("BIDASTEREO_TYPECHECK") == "1":
     except ImportError:
         raise ImportError(
             "BIDASTEREO_TYPECHECK=1 checks the annotations of bidastereo with beartype, which is not installed: "
-            'pip install "bidastereo[typecheck]" (or unset BIDASTEREO_TYPECHECK)'
+            'pip install ".[typecheck]" in a checkout (or unset BIDASTEREO_TYPECHECK)'
         ) from None
     from jaxtyping import install_import_hook as _install_import_hook
 
