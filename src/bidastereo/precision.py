@@ -8,10 +8,16 @@ softmax stay float32, because a pixel coordinate of 300 held in bfloat16 is good
 On CUDA, :func:`arithmetic` also sets the math libraries' own shortcuts for the duration of a
 computation: no TF32 in fp32 (cuDNN uses it for convolutions by default), and float32
 reductions in cuBLAS's fp16/bf16 matrix products (docs/gpu.md).
+
+On a CPU without bf16 arithmetic (no AVX-512 BF16, no AMX) oneDNN emulates bf16 convolutions
+slowly; there :func:`emulates_bf16` is true and the network's convolutions compute the same bf16
+function through float32 kernels (:mod:`bidastereo.network.convolution`).
 """
 
 from __future__ import annotations
 
+import functools
+import os
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, ExitStack, contextmanager, nullcontext
 
@@ -22,6 +28,12 @@ from .errors import InputError
 PRECISIONS = ("fp32", "bf16", "fp16")
 
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+#: Environment variable choosing how bf16 convolutions run on a CPU: ``auto`` (the default:
+#: float32 kernels where the CPU has no bf16 arithmetic), ``native`` (oneDNN's bf16 kernels
+#: always) or ``float32`` (float32 kernels always).
+CPU_BF16_ENV = "BIDASTEREO_CPU_BF16"
+CPU_BF16_MODES = ("auto", "native", "float32")
 
 #: The first CUDA compute capability with bf16 arithmetic (Ampere); older GPUs only emulate it.
 BF16_CAPABILITY = (8, 0)
@@ -101,3 +113,24 @@ def _flag(owner: object, name: str, value: object) -> Iterator[None]:
         yield
     finally:
         setattr(owner, name, previous)
+
+
+@functools.cache
+def cpu_has_bf16_arithmetic() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AVX-512 BF16 or AMX), as PyTorch detects it."""
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(getattr(torch.cpu, name, lambda: False)() for name in checks)
+
+
+def emulates_bf16(x: torch.Tensor) -> bool:
+    """True when a convolution of ``x`` runs under CPU bf16 autocast and should use float32 kernels.
+
+    That is, by default, on a CPU without bf16 arithmetic, where oneDNN's emulated bf16
+    convolutions are about 2.7x slower than its float32 ones; ``BIDASTEREO_CPU_BF16`` overrides it.
+    """
+    if x.device.type != "cpu" or not torch.is_autocast_enabled("cpu") or torch.get_autocast_dtype("cpu") != torch.bfloat16:
+        return False
+    mode = os.environ.get(CPU_BF16_ENV, "auto")
+    if mode not in CPU_BF16_MODES:
+        raise InputError(f"{CPU_BF16_ENV} must be one of {', '.join(CPU_BF16_MODES)}, got {mode!r}")
+    return mode == "float32" or (mode == "auto" and not cpu_has_bf16_arithmetic())

@@ -13,6 +13,7 @@ from typing import Literal
 from torch import Tensor, nn
 
 from ..config import EncoderConfig
+from .convolution import Conv2d
 
 Norm = Literal["instance", "batch"]
 
@@ -31,15 +32,15 @@ class ResidualBlock(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int, norm: Norm, stride: int, shortcut: bool) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(in_channels, out_channels, 3, padding=1, stride=stride)
-        self.conv2 = nn.Conv2d(out_channels, out_channels, 3, padding=1)
+        self.conv1 = Conv2d(in_channels, out_channels, 3, padding=1, stride=stride)
+        self.conv2 = Conv2d(out_channels, out_channels, 3, padding=1)
         self.norm1 = _norm(norm, out_channels)
         self.norm2 = _norm(norm, out_channels)
         self.relu = nn.ReLU()
         self.downsample: nn.Sequential | None = None
         if shortcut:
             self.norm3 = _norm(norm, out_channels)
-            self.downsample = nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, stride=stride), self.norm3)
+            self.downsample = nn.Sequential(Conv2d(in_channels, out_channels, 1, stride=stride), self.norm3)
 
     def forward(self, x: Tensor) -> Tensor:
         y = self.relu(self.norm1(self.conv1(x)))
@@ -60,7 +61,7 @@ class ResidualEncoder(nn.Module):
     def __init__(self, config: EncoderConfig, norm: Norm, last_stride: int, shortcut_always: bool) -> None:
         super().__init__()
         stem, middle, last = config.widths
-        self.conv1 = nn.Conv2d(3, stem, 7, stride=2, padding=3)
+        self.conv1 = Conv2d(3, stem, 7, stride=2, padding=3)
         self.norm1 = _norm(norm, stem)
         self.relu1 = nn.ReLU()
         stages = ((stem, stem, 1), (stem, middle, 2), (middle, last, last_stride))
@@ -70,7 +71,7 @@ class ResidualEncoder(nn.Module):
                 ResidualBlock(out_channels, out_channels, norm, 1, shortcut_always),
             ]
             self.add_module(name, nn.Sequential(*blocks))
-        self.conv2 = nn.Conv2d(last, config.output_dim, 1)
+        self.conv2 = Conv2d(last, config.output_dim, 1)
 
     def forward(self, images: Tensor) -> Tensor:
         x = self.relu1(self.norm1(self.conv1(images)))

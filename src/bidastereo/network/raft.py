@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from ..config import RAFTConfig
 from ..ops import bilinear_sample, convex_upsample, coordinate_grid
+from .convolution import Conv2d
 from .encoder import ResidualEncoder
 
 
@@ -82,11 +83,11 @@ class MotionEncoder(nn.Module):
         corr_channels = config.corr_levels * (2 * config.corr_radius + 1) ** 2
         c1, c2 = config.motion_corr_dims
         f1, f2 = config.motion_flow_dims
-        self.convc1 = nn.Conv2d(corr_channels, c1, 1)
-        self.convc2 = nn.Conv2d(c1, c2, 3, padding=1)
-        self.convf1 = nn.Conv2d(2, f1, 7, padding=3)
-        self.convf2 = nn.Conv2d(f1, f2, 3, padding=1)
-        self.conv = nn.Conv2d(c2 + f2, config.motion_dim - 2, 3, padding=1)
+        self.convc1 = Conv2d(corr_channels, c1, 1)
+        self.convc2 = Conv2d(c1, c2, 3, padding=1)
+        self.convf1 = Conv2d(2, f1, 7, padding=3)
+        self.convf2 = Conv2d(f1, f2, 3, padding=1)
+        self.conv = Conv2d(c2 + f2, config.motion_dim - 2, 3, padding=1)
 
     def forward(self, flow: Tensor, corr: Tensor) -> Tensor:
         cor = F.relu(self.convc2(F.relu(self.convc1(corr))))
@@ -105,7 +106,7 @@ class SeparableConvGRU(nn.Module):
         pad_h, pad_v = (0, kernel // 2), (kernel // 2, 0)
         for suffix, size, pad in (("1", horizontal, pad_h), ("2", vertical, pad_v)):
             for gate in ("z", "r", "q"):
-                self.add_module(f"conv{gate}{suffix}", nn.Conv2d(channels, hidden_dim, size, padding=pad))
+                self.add_module(f"conv{gate}{suffix}", Conv2d(channels, hidden_dim, size, padding=pad))
 
     def forward(self, hidden: Tensor, x: Tensor) -> Tensor:
         for suffix in ("1", "2"):
@@ -120,8 +121,8 @@ class SeparableConvGRU(nn.Module):
 class FlowHead(nn.Module):
     def __init__(self, input_dim: int, hidden_dim: int) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(input_dim, hidden_dim, 3, padding=1)
-        self.conv2 = nn.Conv2d(hidden_dim, 2, 3, padding=1)
+        self.conv1 = Conv2d(input_dim, hidden_dim, 3, padding=1)
+        self.conv2 = Conv2d(hidden_dim, 2, 3, padding=1)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.conv2(F.relu(self.conv1(x)))
@@ -136,9 +137,9 @@ class UpdateBlock(nn.Module):
         self.gru = SeparableConvGRU(config.hidden_dim, config.context_dim + config.motion_dim, kernel=5)
         self.flow_head = FlowHead(config.hidden_dim, config.head_dim)
         self.mask = nn.Sequential(
-            nn.Conv2d(config.hidden_dim, config.head_dim, 3, padding=1),
+            Conv2d(config.hidden_dim, config.head_dim, 3, padding=1),
             nn.ReLU(),
-            nn.Conv2d(config.head_dim, 9 * config.upsample_rate**2, 1),
+            Conv2d(config.head_dim, 9 * config.upsample_rate**2, 1),
         )
 
     def forward(self, hidden: Tensor, context: Tensor, corr: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:

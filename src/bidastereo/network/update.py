@@ -12,7 +12,9 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from ..config import StereoConfig
+from ..precision import emulates_bf16
 from .alignment import align_neighbours
+from .convolution import Conv2d, Conv3d
 
 
 class MotionEncoder(nn.Module):
@@ -23,11 +25,11 @@ class MotionEncoder(nn.Module):
         self.config = config
         state = config.motion_state_dim
         f1, f2 = config.motion_flow_dims
-        self.convc1 = nn.Conv2d(config.corr_dim, config.corr_group_dim, 1)
-        self.convc2 = nn.Conv2d(3 * config.corr_group_dim, config.motion_corr_dim, 3, padding=1)
-        self.convf1 = nn.Conv2d(2, f1, 7, padding=3)
-        self.convf2 = nn.Conv2d(f1, f2, 3, padding=1)
-        self.conv = nn.Conv2d(config.motion_corr_dim + f2 + 3 * state, config.motion_dim - 2 + state, 3, padding=1)
+        self.convc1 = Conv2d(config.corr_dim, config.corr_group_dim, 1)
+        self.convc2 = Conv2d(3 * config.corr_group_dim, config.motion_corr_dim, 3, padding=1)
+        self.convf1 = Conv2d(2, f1, 7, padding=3)
+        self.convf2 = Conv2d(f1, f2, 3, padding=1)
+        self.conv = Conv2d(config.motion_corr_dim + f2 + 3 * state, config.motion_dim - 2 + state, 3, padding=1)
         self.init_hidden_state = nn.Parameter(torch.zeros(1, 1, state, 1, 1))
 
     def initial_state(self, num_frames: int, height: int, width: int) -> Tensor:
@@ -59,21 +61,22 @@ class SeparableConvGRU3D(nn.Module):
 
         def wide_gate() -> nn.Sequential:
             return nn.Sequential(
-                nn.Conv3d(channels, hidden_dim, (1, 1, wide_kernel), padding=(0, 0, wide_kernel // 2)),
+                Conv3d(channels, hidden_dim, (1, 1, wide_kernel), padding=(0, 0, wide_kernel // 2)),
                 nn.GELU(),
-                nn.Conv3d(hidden_dim, hidden_dim, (1, 1, kernel), padding=(0, 0, half)),
+                Conv3d(hidden_dim, hidden_dim, (1, 1, kernel), padding=(0, 0, half)),
             )
 
         self.convz1, self.convr1 = wide_gate(), wide_gate()
-        self.convq1 = nn.Conv3d(channels, hidden_dim, (1, 1, kernel), padding=(0, 0, half))
+        self.convq1 = Conv3d(channels, hidden_dim, (1, 1, kernel), padding=(0, 0, half))
         for suffix, size, pad in (("2", (1, kernel, 1), (0, half, 0)), ("3", (kernel, 1, 1), (half, 0, 0))):
             for gate in ("z", "r", "q"):
-                self.add_module(f"conv{gate}{suffix}", nn.Conv3d(channels, hidden_dim, size, padding=pad))
+                self.add_module(f"conv{gate}{suffix}", Conv3d(channels, hidden_dim, size, padding=pad))
 
     def forward(self, hidden: Tensor, x: Tensor) -> Tensor:
-        if hidden.dtype in (torch.bfloat16, torch.float16) and hidden.device.type == "cpu":
+        if hidden.dtype in (torch.bfloat16, torch.float16) and hidden.device.type == "cpu" and not emulates_bf16(hidden):
             # oneDNN's reduced-type 3D convolutions run ~1.25x faster on channels-last inputs (the
-            # temporal ones 2.3x); float32 keeps the default layout and with it the exact sums.
+            # temporal ones 2.3x); float32 keeps the default layout and with it the exact sums,
+            # and so do bf16's float32 kernels (network/convolution.py), which are faster on it.
             # Measured on CPUs only: other devices keep the default layout.
             hidden = hidden.contiguous(memory_format=torch.channels_last_3d)
             x = x.contiguous(memory_format=torch.channels_last_3d)
@@ -91,8 +94,8 @@ class DisparityHead3D(nn.Module):
 
     def __init__(self, input_dim: int, hidden_dim: int) -> None:
         super().__init__()
-        self.conv1 = nn.Conv3d(input_dim, hidden_dim, 3, padding=1)
-        self.conv2 = nn.Conv3d(hidden_dim, 2, 3, padding=1)
+        self.conv1 = Conv3d(input_dim, hidden_dim, 3, padding=1)
+        self.conv2 = Conv3d(hidden_dim, 2, 3, padding=1)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.conv2(F.relu(self.conv1(x)))
@@ -109,9 +112,9 @@ class MotionPropagationUpdate(nn.Module):
         )
         self.flow_head = DisparityHead3D(config.hidden_dim, config.head_dim)
         self.mask = nn.Sequential(
-            nn.Conv2d(config.hidden_dim, config.head_dim, 3, padding=1),
+            Conv2d(config.hidden_dim, config.head_dim, 3, padding=1),
             nn.ReLU(),
-            nn.Conv2d(config.head_dim, 9 * config.upsample_rate**2, 1),
+            Conv2d(config.head_dim, 9 * config.upsample_rate**2, 1),
         )
 
     def forward(
