@@ -78,19 +78,24 @@ print(live.peak)
 """
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_a_stereo_window_needs_what_the_estimate_says(precision):
+@pytest.mark.parametrize("precision, route, bounds", [
+    ("fp32", "native", (0.9, 1.2)), ("bf16", "native", (0.9, 1.2)), ("bf16", "float32", (1.2, 1.7)),
+])
+def test_a_stereo_window_needs_what_the_estimate_says(precision, route, bounds):
     """Measured on the CPU, every tensor counted (not a convolution's working memory): 1.00 of the
     estimate in fp32 and 1.07 in bf16 (the compact network, 128x160, 5 frames); 0.99 and 1.06 with
     the full network at 128x160 and 4 frames. In a fresh process without the run-time type
-    checker, whose wrappers keep tensors alive longer (1.32 in bf16 with it)."""
+    checker, whose wrappers keep tensors alive longer (1.32 in bf16 with it). bf16's float32 route
+    (a CPU without bf16 arithmetic) also holds each convolution's float32 operands: 1.44 of the
+    estimate (Intel Xeon Skylake, torch 2.13.0), as stereo_window_bytes says."""
     environment = {key: value for key, value in os.environ.items() if key != "BIDASTEREO_TYPECHECK"}
+    environment["BIDASTEREO_CPU_BF16"] = route
     script = _STEREO_WINDOW_PEAK.format(tests=str(Path(__file__).parent), precision=precision)
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=environment, timeout=600)
     assert result.returncode == 0, result.stderr
     peak = int(result.stdout.split()[-1])
     estimate = stereo_window_bytes(128, 160, 5, precision, BiDAStereoConfig.compact())
-    assert 0.9 < peak / estimate < 1.2, (peak, estimate)
+    assert bounds[0] < peak / estimate < bounds[1], (peak, estimate)
 
 
 def test_the_estimates_grow_as_the_shapes_say():

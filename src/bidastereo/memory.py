@@ -57,6 +57,10 @@ def stereo_window_bytes(
     ``3 C`` float32) at 1/4, 1/8 and 1/16; on top of them come its largest working tensors:
     the sampled bank and the correlation's copies, or the update block's (the GRU's inputs and
     gates, the upsampling mask, the motion encoder's outputs), whichever is larger.
+
+    bf16 is counted as GPUs and CPUs with bf16 arithmetic run it. On a CPU without it, bf16's
+    convolutions take float32 kernels (docs/precision.md) and hold float32 copies of their
+    operands while they run: measured 1.44x this estimate (compact network, 128x160, 5 frames).
     """
     config = config or BiDAStereoConfig()
     stereo = config.stereo

@@ -7,7 +7,7 @@ the float32 sums (about one output in 4000 lands on the neighbouring bf16 value)
 has no AVX-512 BF16 or AMX (:func:`~bidastereo.precision.emulates_bf16`), oneDNN emulates bf16
 and runs about 2.7x slower than its float32 kernels, so these layers take the float32 route,
 and for 3D kernels the fastest float32 formulation: PyTorch sends the ConvGRU's temporal and
-1x5 convolutions and the 3x3x3 heads to its slow im2col path, while the same sums written as 2D
+narrow 1x1x5 convolutions and the 3x3x3 heads to its slow im2col path, while the same sums written as 2D
 convolutions run on oneDNN. Everywhere else (fp32, CPUs with bf16 arithmetic, GPUs) they are
 ``nn.Conv2d`` and ``nn.Conv3d`` unchanged, so fp32 keeps the authors' summation order.
 """
