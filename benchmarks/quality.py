@@ -22,6 +22,10 @@ or photometric error on real frames, of the candidates; its disparity range from
 largest disparity) and reported dense (no value = disparity 0) and on its own pixels only.
 Metrics use the usual denominators (``strict=True``), not the authors' non-zero-error quirk.
 
+``--carry-state-both`` runs each stream-schedule checkpoint twice, with ``carry_state`` as
+recommended and flipped, labelled by its value: what carrying the motion state across windows is
+worth, overall and at window boundaries (use clips longer than one window, e.g. ``--frames 20``).
+
 Pictures go to ``--out`` (default ``benchmarks/output``, not committed): the first frame of the
 quick-start clip and of an unseen clip (left frame, ground truth, each model, SGBM) and of the
 real frames. Run by hand, e.g.::
@@ -163,6 +167,21 @@ def settings_sweep(model: StereoVideoModel, args: argparse.Namespace) -> tuple[d
     return best, [{"setting": _settings_text(n), **n, **v} for n, v in rows]
 
 
+def with_carry_state_flipped(models: dict, settings: dict) -> tuple[dict, dict]:
+    """Each stream-schedule model twice, labelled by its ``carry_state``: the recommended value and
+    the other one (same weights), so that one run measures what carrying the state is worth."""
+    flipped_models, flipped_settings = {}, {}
+    for label, model in models.items():
+        if settings[label].get("schedule") != "stream":
+            flipped_models[label], flipped_settings[label] = model, settings[label]
+            continue
+        recommended = bool(settings[label].get("carry_state", False))
+        for carry in (recommended, not recommended):
+            name = f"{label}, carry_state {'on' if carry else 'off'}"
+            flipped_models[name], flipped_settings[name] = model, {**settings[label], "carry_state": carry}
+    return flipped_models, flipped_settings
+
+
 def ground_truth_set(name: str, clips: list, models: dict, settings: dict, precisions: list[str]) -> tuple[dict, dict]:
     """Every model (each precision) and tuned SGBM on ``clips``; the report and the first frame's maps."""
     largest = max(float(c.disparity.max()) for c in clips)
@@ -283,6 +302,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/output"), help="folder for the pictures")
     parser.add_argument("--json", type=Path, help="write every number here")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--carry-state-both", action="store_true",
+                        help="also run each stream-schedule checkpoint with carry_state flipped from its recommendation")
     parser.add_argument("--precisions", type=lambda s: s.split(","), default=["fp32"],
                         help="run the models on the ground-truth sets in each of these, e.g. fp32,bf16 (default fp32)")
     args = parser.parse_args()
@@ -299,6 +320,8 @@ def main() -> None:
             settings[label], sweeps[label] = settings_sweep(model, args)
         else:
             settings[label] = dict(model.recommended)
+    if args.carry_state_both:
+        models, settings = with_carry_state_flipped(models, settings)
     report["settings"] = settings
     if sweeps:
         report["sweeps"] = {"clips": args.sweep_clips, "seeds_from": SWEEP_SEED, "chosen_by": "lowest EPE + TEPE", "rows": sweeps}

@@ -49,6 +49,56 @@ def test_rich_and_shared_textures_keep_the_ground_truth_exact(seed):
         assert shifted.mean() > 2 * error.mean() + 0.5
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_curved_surfaces_keep_the_ground_truth_exact(seed):
+    options = SceneOptions(height=96, width=128, frames=3, curved=1.0, textureless=0.0, **EXACT)
+    clip = generate_clip(seed, options)
+    for t in range(3):
+        visible = clip.visible[t]
+        error = np.abs(_warp_right_to_left(clip.right[t], clip.disparity[t]) - clip.left[t]).mean(-1)[visible]
+        shifted = np.abs(_warp_right_to_left(clip.right[t], clip.disparity[t] + 1.0) - clip.left[t]).mean(-1)[visible]
+        assert error.mean() < 1.0
+        assert shifted.mean() > 2 * error.mean() + 0.5
+    for t in range(2):
+        flow, valid = clip.flow[t], clip.flow_valid[t]
+        xs = (np.arange(128)[None, :] + flow[..., 0]).astype(np.float32)
+        ys = (np.arange(96)[:, None] + flow[..., 1]).astype(np.float32)
+        pulled = cv2.remap(clip.right[t + 1].astype(np.float32), xs, ys, cv2.INTER_LINEAR)
+        assert valid.mean() > 0.5
+        assert np.abs(pulled - clip.right[t]).mean(-1)[valid].mean() < 1.5
+
+
+def test_curved_surfaces_are_not_planes_and_stay_in_range():
+    # A plane's disparity has no second derivative inside a layer; a dome or a cylinder has.
+    def curvature(curved):
+        values = []
+        for seed in range(4):
+            disparity = generate_clip(seed, SceneOptions(height=96, width=128, frames=1, curved=curved)).disparity[0].astype(np.float64)
+            second = np.abs(disparity[:, 2:] - 2 * disparity[:, 1:-1] + disparity[:, :-2])
+            values.append(np.median(second[second < 0.5]))  # inside surfaces, not across depth edges
+        return float(np.mean(values))
+
+    assert curvature(0.0) < 1e-5
+    assert curvature(1.0) > 1e-4
+    for seed in range(4):
+        disparity = generate_clip(seed, SceneOptions(height=96, width=128, frames=6, curved=1.0, disparity_range=(2.0, 30.0))).disparity
+        assert disparity.min() >= 1.0 - 1e-4 and disparity.max() <= 30.0 * 1.6 + 0.25 * 30.0
+
+
+def test_a_curved_right_view_solves_its_fixed_point():
+    from bidastereo.synthetic import _make_scene
+
+    options = SceneOptions(height=96, width=128, frames=2, curved=1.0)
+    layers = [layer for layer in _make_scene(np.random.default_rng(5), options) if layer.bump]
+    assert layers
+    ys, xs = np.mgrid[0:96, 0:128].astype(np.float64)
+    for layer in layers:
+        left_map = layer.texture_map(1)
+        left_xs = layer.left_x_of_right(1, left_map, xs, ys)
+        residual = left_xs - layer.disparity(1, left_map, left_xs, ys) - xs
+        assert np.abs(residual).max() < 1e-6
+
+
 def test_rich_textures_have_edges_inside_surfaces():
     # More colour edges than depth edges: texture edges inside one surface (the point of them).
     def edge_ratio(options):
@@ -119,7 +169,7 @@ def test_same_seed_same_clip_other_seed_other_clip():
     frames=st.integers(1, 4),
 )
 def test_any_size_and_length_gives_consistent_arrays(seed, height, width, frames):
-    options = SceneOptions(height=height, width=width, frames=frames, disparity_range=(1.0, 24.0))
+    options = SceneOptions(height=height, width=width, frames=frames, disparity_range=(1.0, 24.0), curved=0.5)
     clip = generate_clip(seed, options)
     assert clip.left.shape == clip.right.shape == (frames, height, width, 3)
     assert clip.left.dtype == np.uint8
@@ -161,6 +211,7 @@ def test_photometric_differences_and_noise_change_the_views():
         (dict(max_slant=0.7), "max_slant"),
         (dict(objects=(3, 1)), "objects"),
         (dict(shared_texture=1.5), "shared_texture"),
+        (dict(curved=-0.1), "curved"),
     ],
 )
 def test_bad_options_are_one_clear_error(options, message):

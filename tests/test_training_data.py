@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,13 @@ from model_helpers import tiny_config
 
 from bidastereo import cli
 from bidastereo.errors import InputError
-from bidastereo.training import COMPACT_GENERAL_RECIPE, Recipe, SyntheticClips
+from bidastereo.training import (
+    COMPACT_GENERAL_RECIPE,
+    COMPACT_GENERAL_STREAM_2_RECIPE,
+    COMPACT_GENERAL_STREAM_RECIPE,
+    Recipe,
+    SyntheticClips,
+)
 from bidastereo.weights import read_trained_metadata
 from test_synthetic import _warp_right_to_left
 
@@ -43,6 +50,21 @@ def test_scaled_and_cropped_clips_keep_their_ground_truth():
             for offset in (0.0, 1.0)
         )
         assert np.median(error) < 2.0 and np.median(error) < 0.5 * np.median(shifted)
+
+
+def test_the_second_stream_stretch_draws_curved_surfaces_from_a_committed_file():
+    # Its init is a file in the repository (the first stretch's fp16 weights), not a run folder
+    # a fresh clone lacks; half of its surfaces are curved, with the ground truth still exact.
+    root = Path(__file__).resolve().parents[1]
+    recipe = COMPACT_GENERAL_STREAM_2_RECIPE
+    assert read_trained_metadata(root / recipe.init).metadata["recipe"]["seed"] == COMPACT_GENERAL_STREAM_RECIPE.seed
+    assert recipe.scene["curved"] == 0.5 and recipe.stream_training
+    small = replace(recipe, height=64, width=96, frames=2, overlap=1, init=None, augment={},
+                    scene={**recipe.scene, "photometric": False, "noise": 0.0, "curved": 1.0})
+    clip = SyntheticClips(small).clip(0, 0)
+    visible = np.arange(96)[None, :] - clip.disparity[0] - 1 >= 0
+    error = np.abs(_warp_right_to_left(clip.right[0], clip.disparity[0]) - clip.left[0]).mean(-1)[visible]
+    assert np.median(error) < 2.0
 
 
 def test_the_recipe_draws_larger_disparities_than_0_2_0():

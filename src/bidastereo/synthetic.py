@@ -1,11 +1,11 @@
 """Procedural dynamic stereo video with exact ground truth: for training, tests and demos.
 
-A scene is a stack of textured planar layers seen by a rectified stereo pair: a background
-that fills the view and several foreground objects of random shape. Each layer moves in the
-image (translation, rotation, scale, plus the parallax of a panning camera) and its disparity is
-a plane in the layer's own coordinates (so objects are slanted) whose offset changes over time
-(motion in depth). Nearer layers (larger disparity) hide farther ones in each view separately,
-so occlusions are right in both views.
+A scene is a stack of textured planar (optionally curved) layers seen by a rectified stereo
+pair: a background that fills the view and several foreground objects of random shape. Each
+layer moves in the image (translation, rotation, scale, plus the parallax of a panning camera)
+and its disparity is a plane in the layer's own coordinates (so objects are slanted) whose
+offset changes over time (motion in depth). Nearer layers (larger disparity) hide farther ones
+in each view separately, so occlusions are right in both views.
 
 Why the ground truth is exact: a layer's colour at a left pixel ``x`` is its texture at
 ``A x`` (``A`` an affine map, per layer and frame), and its disparity there is the plane
@@ -14,6 +14,12 @@ Why the ground truth is exact: a layer's colour at a left pixel ``x`` is its tex
 right view is the texture under another affine map and is rendered directly, not warped from
 the left one. Left and right colours of a point differ only by the per-view photometric change
 and noise that the options add.
+
+Curved surfaces (``SceneOptions.curved``): a layer may add a bump to its plane, a dome or a
+cylinder ``h * (1 - |Q (u - c)|^2)`` in its texture coordinates ``u``, bulging towards the camera.
+Its right view has no closed form; each right pixel's left position is the fixed point of
+``x = (x_r + p0 + p2 y + bump(x, y)) / (1 - p1)``, a contraction because the bump's slope is
+bounded (iterated to well under 1e-6 px), and the texture is sampled there.
 
 Convention: frames are RGB uint8 ``[T, H, W, 3]``; ``disparity[t]`` is the left view's, in
 pixels, positive (``right(x - d, y) ~ left(x, y)``); ``flow[t]`` is the right view's flow from
@@ -56,6 +62,9 @@ class SceneOptions:
     # Depth edges that are not colour edges: probability that an object wears a piece of the
     # background's texture (the same colours and statistics as what it occludes).
     shared_texture: float = 0.0
+    # Non-planar surfaces: probability that a layer is a dome or a cylinder instead of a plane
+    # (off by default, so that the clips of earlier seeds stay as they were).
+    curved: float = 0.0
 
     def __post_init__(self) -> None:
         if self.height < 8 or self.width < 8:
@@ -69,6 +78,8 @@ class SceneOptions:
             raise InputError(f"max_slant must be in [0, 0.5), got {self.max_slant}")
         if not 0 <= self.shared_texture <= 1:
             raise InputError(f"shared_texture must be a probability in [0, 1], got {self.shared_texture}")
+        if not 0 <= self.curved <= 1:
+            raise InputError(f"curved must be a probability in [0, 1], got {self.curved}")
         if not 0 <= self.objects[0] <= self.objects[1]:
             raise InputError(f"objects must be (fewest, most) with 0 <= fewest <= most, got {self.objects}")
 
@@ -79,7 +90,7 @@ class SceneOptions:
 QUICK_START = SceneOptions(
     height=256, width=320, frames=20, objects=(2, 6), disparity_range=(1.0, 48.0), max_slant=0.12, max_speed=4.0,
     max_depth_speed=0.6, camera_motion=True, photometric=True, noise=2.0, textureless=0.15,
-    rich_textures=False, shared_texture=0.0,
+    rich_textures=False, shared_texture=0.0, curved=0.0,
 )
 
 
@@ -108,6 +119,8 @@ class _Layer:
     offset: float  # disparity at the texture centre, frame 0
     depth_speed: float  # disparity change per frame
     slant: np.ndarray  # disparity gradient in texture pixels (du, dv)
+    bump: float = 0.0  # disparity a curved surface adds at its crest (0: a plane)
+    bump_shape: np.ndarray | None = None  # 2x2, texture offset -> bump coordinates q, |q| <= 1 on the texture
 
     @property
     def texture_centre(self) -> np.ndarray:
@@ -131,6 +144,38 @@ class _Layer:
         p0 = self.offset + self.depth_speed * t + self.slant @ (texture_map[:2, 2] - self.texture_centre)
         return np.array([p0, gradient[0], gradient[1]])
 
+    def disparity(self, t: int, texture_map: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """The left view's disparity of this surface at left-image points ``(xs, ys)``."""
+        p0, p1, p2 = self.disparity_plane(t, texture_map)
+        return p0 + p1 * xs + p2 * ys + self.bump_disparity(texture_map, xs, ys)
+
+    def bump_disparity(self, texture_map: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray | float:
+        """What the bump adds at left-image points: ``h * max(0, 1 - |q|^2)``, ``q = Q (u - c)``."""
+        if not self.bump:
+            return 0.0
+        u = texture_map[0, 0] * xs + texture_map[0, 1] * ys + texture_map[0, 2] - self.texture_centre[0]
+        v = texture_map[1, 0] * xs + texture_map[1, 1] * ys + texture_map[1, 2] - self.texture_centre[1]
+        q0 = self.bump_shape[0, 0] * u + self.bump_shape[0, 1] * v
+        q1 = self.bump_shape[1, 0] * u + self.bump_shape[1, 1] * v
+        return self.bump * np.maximum(0.0, 1.0 - (q0**2 + q1**2))
+
+    def left_x_of_right(self, t: int, texture_map: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """Left-image ``x`` of the surface point seen at right-image points ``(xs, ys)`` (same row):
+        the plane's closed form, then the fixed point of the bump (a contraction, see the module)."""
+        p0, p1, p2 = self.disparity_plane(t, texture_map)
+        x = (xs + p0 + p2 * ys) / (1 - p1)
+        for _ in range(_BUMP_ITERATIONS if self.bump else 0):
+            x = (xs + p0 + p2 * ys + self.bump_disparity(texture_map, x, ys)) / (1 - p1)
+        return x
+
+
+#: Fixed-point iterations of a curved surface's right view: each shrinks the error by the bump's
+#: slope over ``1 - p1`` (at most about 0.2 / 0.75 with the largest planes' slopes), so 16 shrink a
+#: start error of the bump's height (at most 0.25 of the largest disparity) below 1e-6 px.
+_BUMP_ITERATIONS = 16
+#: Largest slope of a bump in the image at the layer's initial scale (d disparity / d x).
+_BUMP_SLOPE = 0.2
+
 
 def generate_clip(seed: int, options: SceneOptions | None = None) -> SyntheticClip:
     """Render the clip of ``seed``: the same seed and options always give the same clip."""
@@ -151,7 +196,7 @@ def generate_clip(seed: int, options: SceneOptions | None = None) -> SyntheticCl
         visible.append(_seen_in_right(left_disp, left_id, right_id))
         right_ids.append(right_id)
         right_maps.append(maps)
-    flows, flow_valid = _right_flows(right_ids, right_maps, xs, ys)
+    flows, flow_valid = _right_flows(layers, right_ids, right_maps, xs, ys)
     return SyntheticClip(
         left=np.stack(left_images),
         right=np.stack(right_images),
@@ -183,7 +228,7 @@ def _make_scene(rng: np.random.Generator, options: SceneOptions) -> list[_Layer]
             depth_speed = (min(max(last, low), high) - offset) / max(options.frames - 1, 1)
         lowest = min(offset, offset + depth_speed * max(options.frames - 1, 0))
         bound = min(options.max_slant * (0.5 if background else 1.0), max(lowest - low / 2, 0.0) / (2 * reach))
-        return _Layer(
+        surface = _Layer(
             texture=texture,
             mask=mask,
             centre=centre,
@@ -196,6 +241,9 @@ def _make_scene(rng: np.random.Generator, options: SceneOptions) -> list[_Layer]
             depth_speed=depth_speed,
             slant=rng.uniform(-1, 1, size=2) * bound,
         )
+        if options.curved and rng.random() < options.curved:
+            surface.bump, surface.bump_shape = _bump(rng, float(reach), surface.scale, float(high))
+        return surface
 
     # The background texture is large enough to cover the view over the whole clip.
     travel = (np.abs(pan) + abs(parallax) * high) * options.frames + 8
@@ -216,6 +264,19 @@ def _make_scene(rng: np.random.Generator, options: SceneOptions) -> list[_Layer]
             texture = _texture(rng, side, side, options)
         layers.append(layer(offset, _shape_mask(rng, side), texture, centre, side / math.sqrt(2), False))
     return layers
+
+
+def _bump(rng: np.random.Generator, reach: float, scale: float, high: float) -> tuple[float, np.ndarray]:
+    """A dome or a cylinder (along a random axis) over a texture of radius ``reach``: its height
+    (disparity) and the 2x2 map to its coordinates, whose norm is 1 at ``reach``."""
+    if rng.random() < 0.5:
+        shape = np.eye(2) / reach
+    else:
+        angle = rng.uniform(0, math.pi)
+        shape = np.array([[math.cos(angle), math.sin(angle)], [0.0, 0.0]]) / reach
+    # The slope of h (1 - |q|^2) peaks at 2 h / reach (texture pixels), over ``scale`` in the image.
+    height = rng.uniform(0.3, 1.0) * min(_BUMP_SLOPE * reach * scale / 2, 0.25 * high)
+    return float(height), shape
 
 
 def _shape_mask(rng: np.random.Generator, side: int) -> np.ndarray:
@@ -387,8 +448,9 @@ def _flat(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- rendering
 def _render(
     layers: list[_Layer], t: int, xs: np.ndarray, ys: np.ndarray, *, right_view: bool
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
-    """Colour ``[H, W, 3]``, disparity, front layer id and each layer's 3x3 image->texture map.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray | None]]:
+    """Colour ``[H, W, 3]``, disparity, front layer id and each layer's 3x3 image->texture map
+    (``None`` for a curved layer, which has none).
 
     ``xs``/``ys``: the pixel coordinates ``[H, W]`` (float64) of the view.
     """
@@ -399,29 +461,85 @@ def _render(
     maps = []
     for index, layer in enumerate(layers):
         left_map = layer.texture_map(t)
-        p0, p1, p2 = layer.disparity_plane(t, left_map)
-        if right_view:
-            # Right pixel (x_r, y) shows the left pixel x = (x_r + p0 + p2 y) / (1 - p1).
-            to_left = np.array([[1 / (1 - p1), p2 / (1 - p1), p0 / (1 - p1)], [0, 1, 0], [0, 0, 1]])
-            image_map = left_map @ to_left
-            disparity = (xs + p0 + p2 * ys) / (1 - p1) - xs
+        if layer.bump:
+            texture, covered, disparity = _render_curved(layer, t, left_map, xs, ys, right_view=right_view)
+            image_map = None
         else:
-            image_map = left_map
-            disparity = p0 + p1 * xs + p2 * ys
+            texture, covered, disparity, image_map = _render_planar(layer, t, left_map, xs, ys, right_view=right_view)
         maps.append(image_map)
-        affine = image_map[:2].astype(np.float32)
-        flags = cv2.WARP_INVERSE_MAP
-        texture = cv2.warpAffine(
-            layer.texture, affine, (width, height), flags=flags | cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101
-        )
-        covered = cv2.warpAffine(
-            layer.mask, affine, (width, height), flags=flags | cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
-        ).astype(bool)
         wins = covered & (disparity > depth)
         colour[wins] = texture[wins]
         depth[wins] = disparity[wins]
         front[wins] = index
     return colour, depth.astype(np.float32), front, maps
+
+
+def _render_planar(
+    layer: _Layer, t: int, left_map: np.ndarray, xs: np.ndarray, ys: np.ndarray, *, right_view: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A planar layer's colour, coverage and disparity in one view, and its image->texture map."""
+    height, width = xs.shape
+    p0, p1, p2 = layer.disparity_plane(t, left_map)
+    if right_view:
+        # Right pixel (x_r, y) shows the left pixel x = (x_r + p0 + p2 y) / (1 - p1).
+        to_left = np.array([[1 / (1 - p1), p2 / (1 - p1), p0 / (1 - p1)], [0, 1, 0], [0, 0, 1]])
+        image_map = left_map @ to_left
+        disparity = (xs + p0 + p2 * ys) / (1 - p1) - xs
+    else:
+        image_map = left_map
+        disparity = p0 + p1 * xs + p2 * ys
+    affine = image_map[:2].astype(np.float32)
+    flags = cv2.WARP_INVERSE_MAP
+    texture = cv2.warpAffine(
+        layer.texture, affine, (width, height), flags=flags | cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101
+    )
+    covered = cv2.warpAffine(
+        layer.mask, affine, (width, height), flags=flags | cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
+    ).astype(bool)
+    return texture, covered, disparity, image_map
+
+
+def _render_curved(
+    layer: _Layer, t: int, left_map: np.ndarray, xs: np.ndarray, ys: np.ndarray, *, right_view: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A curved layer's colour, coverage and disparity in one view, sampled per pixel inside the
+    box that its texture can reach (nothing of the layer is seen outside it)."""
+    height, width = xs.shape
+    texture = np.zeros((height, width, 3), np.float32)
+    covered = np.zeros((height, width), bool)
+    disparity = np.full((height, width), -np.inf)
+    box = _reach(layer, t, left_map, width, height, right_view=right_view)
+    if box is None:
+        return texture, covered, disparity
+    xs, ys = xs[box], ys[box]
+    left_xs = layer.left_x_of_right(t, left_map, xs, ys) if right_view else xs
+    disparity[box] = left_xs - xs if right_view else layer.disparity(t, left_map, xs, ys)
+    u = (left_map[0, 0] * left_xs + left_map[0, 1] * ys + left_map[0, 2]).astype(np.float32)
+    v = (left_map[1, 0] * left_xs + left_map[1, 1] * ys + left_map[1, 2]).astype(np.float32)
+    texture[box] = cv2.remap(layer.texture, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
+    covered[box] = cv2.remap(layer.mask, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT).astype(bool)
+    return texture, covered, disparity
+
+
+def _reach(
+    layer: _Layer, t: int, left_map: np.ndarray, width: int, height: int, *, right_view: bool
+) -> tuple[slice, slice] | None:
+    """Rows and columns of the view where a layer's texture can appear (``None``: nowhere): its
+    corners mapped to the left image, and in the right view shifted left by up to its largest
+    disparity (the plane's at a corner plus the bump's height), with a margin of 2 pixels."""
+    texture_height, texture_width = layer.texture.shape[:2]
+    corners = np.array([[0, 0, 1], [texture_width, 0, 1], [0, texture_height, 1], [texture_width, texture_height, 1]], float)
+    image = corners @ np.linalg.inv(left_map).T
+    p0, p1, p2 = layer.disparity_plane(t, left_map)
+    largest = float(np.max(p0 + p1 * image[:, 0] + p2 * image[:, 1])) + layer.bump
+    low_x, high_x = image[:, 0].min(), image[:, 0].max()
+    if right_view:
+        low_x -= max(largest, 0.0)
+    x0, x1 = max(int(math.floor(low_x)) - 2, 0), min(int(math.ceil(high_x)) + 3, width)
+    y0, y1 = max(int(math.floor(image[:, 1].min())) - 2, 0), min(int(math.ceil(image[:, 1].max())) + 3, height)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return slice(y0, y1), slice(x0, x1)
 
 
 def _seen_in_right(disparity: np.ndarray, left_id: np.ndarray, right_id: np.ndarray) -> np.ndarray:
@@ -436,9 +554,12 @@ def _seen_in_right(disparity: np.ndarray, left_id: np.ndarray, right_id: np.ndar
 
 
 def _right_flows(
-    ids: list[np.ndarray], maps: list[list[np.ndarray]], xs: np.ndarray, ys: np.ndarray
+    layers: list[_Layer], ids: list[np.ndarray], maps: list[list[np.ndarray | None]], xs: np.ndarray, ys: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Right-view flow t -> t+1 of each pixel's front layer, and where that point is still seen."""
+    """Right-view flow t -> t+1 of each pixel's front layer, and where that point is still seen.
+
+    ``maps[t][i]``: layer ``i``'s right image -> texture affine map at frame ``t`` (``None`` for a
+    curved layer, whose points are followed through the left view instead)."""
     height, width = xs.shape
     pairs = max(len(ids) - 1, 0)
     flows = np.zeros((pairs, height, width, 2), np.float32)
@@ -447,6 +568,9 @@ def _right_flows(
     for t in range(pairs):
         for index in np.unique(ids[t]):
             where = ids[t] == index
+            if maps[t][index] is None:
+                flows[t][where] = _curved_right_flow(layers[index], t, xs[where], ys[where])
+                continue
             step = np.linalg.inv(maps[t + 1][index]) @ maps[t][index]  # image(t) -> texture -> image(t+1)
             moved = points[where] @ step.T
             flows[t][where] = (moved[:, :2] - points[where][:, :2]).astype(np.float32)
@@ -456,6 +580,17 @@ def _right_flows(
         ty = np.clip(np.round(target[..., 1]), 0, height - 1).astype(int)
         valid[t] = inside & (ids[t + 1][ty, tx] == ids[t])
     return flows, valid
+
+
+def _curved_right_flow(layer: _Layer, t: int, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Right-view flow ``[N, 2]`` of a curved layer's points seen at right pixels ``(xs, ys)``:
+    right (t) -> left (t) -> texture -> left (t + 1) -> right (t + 1)."""
+    now, later = layer.texture_map(t), layer.texture_map(t + 1)
+    left_xs = layer.left_x_of_right(t, now, xs, ys)
+    texture_points = now @ np.stack([left_xs, ys, np.ones_like(xs)])
+    moved = np.linalg.inv(later) @ texture_points
+    right_xs = moved[0] - layer.disparity(t + 1, later, moved[0], moved[1])
+    return np.stack([right_xs - xs, moved[1] - ys], axis=-1).astype(np.float32)
 
 
 class _Photometric:

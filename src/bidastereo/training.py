@@ -172,10 +172,19 @@ COMPACT_GENERAL_STREAM_RECIPE = replace(
     COMPACT_GENERAL_RECIPE, steps=250, batch_size=1, learning_rate=1e-4, stream_training=True, overlap=2, seed=600_000,
     init="runs/compact-general-500.safetensors",
 )
+#: A second stream-training stretch, a warm restart with its own one-cycle schedule from the first
+#: stretch's committed weights (``weights/compact-general-stream-step250.safetensors``) on fresh
+#: clips (seeds from 700,000) in which half the surfaces are curved (domes and cylinders).
+#: ``bidastereo train runs/compact-general-stream-2 --recipe compact-general-stream-2`` (docs/training.md).
+COMPACT_GENERAL_STREAM_2_RECIPE = replace(
+    COMPACT_GENERAL_STREAM_RECIPE, steps=260, seed=700_000, init="weights/compact-general-stream-step250.safetensors",
+    scene={**COMPACT_GENERAL_STREAM_RECIPE.scene, "curved": 0.5},
+)
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
     "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
-    "compact-general-stream": COMPACT_GENERAL_STREAM_RECIPE, "default": Recipe(),
+    "compact-general-stream": COMPACT_GENERAL_STREAM_RECIPE,
+    "compact-general-stream-2": COMPACT_GENERAL_STREAM_2_RECIPE, "default": Recipe(),
 }
 
 
