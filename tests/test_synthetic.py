@@ -24,10 +24,10 @@ def _warp_right_to_left(right: np.ndarray, disparity: np.ndarray) -> np.ndarray:
     return cv2.remap(right.astype(np.float32), xs, ys, cv2.INTER_LINEAR)
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_right_view_warped_by_ground_truth_recovers_left_view(seed):
-    clip = generate_clip(seed, SceneOptions(height=96, width=128, frames=3, **EXACT))
-    for t in range(3):
+def _assert_right_view_warps_to_left_view(clip) -> None:
+    """The right view warped by the left view's ground truth gives the left view back on every
+    visible pixel, and a disparity 1 px off does not."""
+    for t in range(clip.left.shape[0]):
         visible = clip.visible[t]
         assert visible.mean() > 0.5
         error = np.abs(_warp_right_to_left(clip.right[t], clip.disparity[t]) - clip.left[t]).mean(-1)[visible]
@@ -37,35 +37,34 @@ def test_right_view_warped_by_ground_truth_recovers_left_view(seed):
         assert shifted.mean() > 2 * error.mean() + 0.5
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_rich_and_shared_textures_keep_the_ground_truth_exact(seed):
-    options = SceneOptions(height=96, width=128, frames=2, rich_textures=True, shared_texture=0.5, **EXACT)
-    clip = generate_clip(seed, options)
-    for t in range(2):
-        visible = clip.visible[t]
-        error = np.abs(_warp_right_to_left(clip.right[t], clip.disparity[t]) - clip.left[t]).mean(-1)[visible]
-        shifted = np.abs(_warp_right_to_left(clip.right[t], clip.disparity[t] + 1.0) - clip.left[t]).mean(-1)[visible]
-        assert error.mean() < 1.0
-        assert shifted.mean() > 2 * error.mean() + 0.5
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_curved_surfaces_keep_the_ground_truth_exact(seed):
-    options = SceneOptions(height=96, width=128, frames=3, curved=1.0, textureless=0.0, **EXACT)
-    clip = generate_clip(seed, options)
-    for t in range(3):
-        visible = clip.visible[t]
-        error = np.abs(_warp_right_to_left(clip.right[t], clip.disparity[t]) - clip.left[t]).mean(-1)[visible]
-        shifted = np.abs(_warp_right_to_left(clip.right[t], clip.disparity[t] + 1.0) - clip.left[t]).mean(-1)[visible]
-        assert error.mean() < 1.0
-        assert shifted.mean() > 2 * error.mean() + 0.5
-    for t in range(2):
+def _assert_right_flow_is_exact(clip) -> None:
+    """Frame t + 1 of the right view pulled by the flow gives frame t where the flow is valid."""
+    height, width = clip.disparity.shape[1:]
+    for t in range(clip.left.shape[0] - 1):
         flow, valid = clip.flow[t], clip.flow_valid[t]
-        xs = (np.arange(128)[None, :] + flow[..., 0]).astype(np.float32)
-        ys = (np.arange(96)[:, None] + flow[..., 1]).astype(np.float32)
+        xs = (np.arange(width)[None, :] + flow[..., 0]).astype(np.float32)
+        ys = (np.arange(height)[:, None] + flow[..., 1]).astype(np.float32)
         pulled = cv2.remap(clip.right[t + 1].astype(np.float32), xs, ys, cv2.INTER_LINEAR)
         assert valid.mean() > 0.5
         assert np.abs(pulled - clip.right[t]).mean(-1)[valid].mean() < 1.5
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_right_view_warped_by_ground_truth_recovers_left_view(seed):
+    _assert_right_view_warps_to_left_view(generate_clip(seed, SceneOptions(height=96, width=128, frames=3, **EXACT)))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_rich_and_shared_textures_keep_the_ground_truth_exact(seed):
+    options = SceneOptions(height=96, width=128, frames=2, rich_textures=True, shared_texture=0.5, **EXACT)
+    _assert_right_view_warps_to_left_view(generate_clip(seed, options))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_curved_surfaces_keep_the_ground_truth_and_the_flow_exact(seed):
+    clip = generate_clip(seed, SceneOptions(height=96, width=128, frames=3, curved=1.0, textureless=0.0, **EXACT))
+    _assert_right_view_warps_to_left_view(clip)
+    _assert_right_flow_is_exact(clip)
 
 
 def test_curved_surfaces_are_not_planes_and_stay_in_range():
@@ -142,15 +141,7 @@ def test_quick_start_clip_is_the_one_0_2_0_wrote():
 
 @pytest.mark.parametrize("seed", range(4))
 def test_right_view_flow_is_exact_where_valid(seed):
-    clip = generate_clip(seed, SceneOptions(height=96, width=128, frames=3, **EXACT))
-    height, width = clip.disparity.shape[1:]
-    for t in range(2):
-        flow, valid = clip.flow[t], clip.flow_valid[t]
-        xs = (np.arange(width)[None, :] + flow[..., 0]).astype(np.float32)
-        ys = (np.arange(height)[:, None] + flow[..., 1]).astype(np.float32)
-        pulled = cv2.remap(clip.right[t + 1].astype(np.float32), xs, ys, cv2.INTER_LINEAR)
-        assert valid.mean() > 0.5
-        assert np.abs(pulled - clip.right[t]).mean(-1)[valid].mean() < 1.5
+    _assert_right_flow_is_exact(generate_clip(seed, SceneOptions(height=96, width=128, frames=3, **EXACT)))
 
 
 def test_same_seed_same_clip_other_seed_other_clip():
