@@ -22,6 +22,10 @@ or photometric error on real frames, of the candidates; its disparity range from
 largest disparity) and reported dense (no value = disparity 0) and on its own pixels only.
 Metrics use the usual denominators (``strict=True``), not the authors' non-zero-error quirk.
 
+``--card CARD.json`` writes the first checkpoint's export card: its settings as the
+``recommended`` inference defaults and its fp32 figures against SGBM's on each set, which
+``bidastereo train RUN --export FILE --export-metadata CARD.json`` merges into a published file.
+
 ``--carry-state-both`` runs each stream-schedule checkpoint twice, with ``carry_state`` as
 recommended and flipped, labelled by its value: what carrying the motion state across windows is
 worth, overall and at window boundaries (use clips longer than one window, e.g. ``--frames 20``).
@@ -38,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -285,6 +290,34 @@ def picture(maps: dict, path: Path) -> None:
     print(f"picture written to {path}")
 
 
+#: The card's name of each set of a report.
+CARD_SETS = {"unseen": "unseen_raycast", "quick_start": "quick_start", "held_out": "held_out_synthetic"}
+
+
+def export_card(report: dict, label: str, command: str) -> dict:
+    """What ``bidastereo train --export-metadata`` merges into a published file: the checkpoint
+    ``label``'s settings as its ``recommended`` inference defaults, and its fp32 figures against
+    SGBM's dense ones on each set of ``report`` (a run of this script)."""
+    quality = {"benchmark": f"{command}, {report['date']}", "machine": report["machine"]}
+    metrics = ("epe", "bad1", "tepe", "tbad1")
+    for name, card_name in CARD_SETS.items():
+        if name not in report:
+            continue
+        rows = {row["method"]: row for row in report[name]["rows"]}
+        sgbm = next(method for method in rows if method.startswith("SGBM dense"))
+        quality[card_name] = {
+            "clips": report[name]["clips"], "frames": report[name]["frames"], "size": report[name]["size"],
+            "model": {key: rows[f"{label} (fp32)"][key] for key in metrics},
+            "sgbm_dense": {key: rows[sgbm][key] for key in metrics},
+            "sgbm": sgbm,
+        }
+    if "real" in report:
+        row = next(row for row in report["real"]["rows"] if row["method"] == label)
+        quality["real_demo"] = {"frames": report["real"]["frames"], "photometric_model_over_sgbm": row["photometric / SGBM"],
+                                "consistency_model_over_sgbm": row["consistency / SGBM"]}
+    return {"recommended": report["settings"][label], "quality": quality}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default="bidastereo-compact")
@@ -302,11 +335,15 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/output"), help="folder for the pictures")
     parser.add_argument("--json", type=Path, help="write every number here")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--card", type=Path,
+                        help="write the first checkpoint's export card here (bidastereo train --export-metadata)")
     parser.add_argument("--carry-state-both", action="store_true",
                         help="also run each stream-schedule checkpoint with carry_state flipped from its recommendation")
     parser.add_argument("--precisions", type=lambda s: s.split(","), default=["fp32"],
                         help="run the models on the ground-truth sets in each of these, e.g. fp32,bf16 (default fp32)")
     args = parser.parse_args()
+    if args.card and args.carry_state_both:
+        parser.error("--card records the recommended settings as measured: leave out --carry-state-both")
     if args.threads:
         torch.set_num_threads(args.threads)
     checkpoints = [args.checkpoint, *args.compare]
@@ -342,6 +379,10 @@ def main() -> None:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")
+    if args.card:
+        command = "benchmarks/quality.py " + " ".join(sys.argv[1:])
+        args.card.parent.mkdir(parents=True, exist_ok=True)
+        args.card.write_text(json.dumps(export_card(report, next(iter(models)), command), indent=2) + "\n")
 
 
 if __name__ == "__main__":
