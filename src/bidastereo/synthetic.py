@@ -147,14 +147,13 @@ class _Layer:
     def disparity(self, t: int, texture_map: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
         """The left view's disparity of this surface at left-image points ``(xs, ys)``."""
         p0, p1, p2 = self.disparity_plane(t, texture_map)
-        return p0 + p1 * xs + p2 * ys + self.bump_disparity(texture_map, xs, ys)
+        return p0 + p1 * xs + p2 * ys + self.bump_at(*_to_texture(texture_map, xs, ys))
 
-    def bump_disparity(self, texture_map: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray | float:
-        """What the bump adds at left-image points: ``h * max(0, 1 - |q|^2)``, ``q = Q (u - c)``."""
+    def bump_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray | float:
+        """What the bump adds at texture points ``(u, v)``: ``h * max(0, 1 - |q|^2)``, ``q = Q (u - c)``."""
         if not self.bump:
             return 0.0
-        u = texture_map[0, 0] * xs + texture_map[0, 1] * ys + texture_map[0, 2] - self.texture_centre[0]
-        v = texture_map[1, 0] * xs + texture_map[1, 1] * ys + texture_map[1, 2] - self.texture_centre[1]
+        u, v = u - self.texture_centre[0], v - self.texture_centre[1]
         q0 = self.bump_shape[0, 0] * u + self.bump_shape[0, 1] * v
         q1 = self.bump_shape[1, 0] * u + self.bump_shape[1, 1] * v
         return self.bump * np.maximum(0.0, 1.0 - (q0**2 + q1**2))
@@ -165,8 +164,15 @@ class _Layer:
         p0, p1, p2 = self.disparity_plane(t, texture_map)
         x = (xs + p0 + p2 * ys) / (1 - p1)
         for _ in range(_BUMP_ITERATIONS if self.bump else 0):
-            x = (xs + p0 + p2 * ys + self.bump_disparity(texture_map, x, ys)) / (1 - p1)
+            x = (xs + p0 + p2 * ys + self.bump_at(*_to_texture(texture_map, x, ys))) / (1 - p1)
         return x
+
+
+def _to_texture(texture_map: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Texture coordinates ``(u, v)`` of image points ``(xs, ys)`` under a 3x3 affine map."""
+    u = texture_map[0, 0] * xs + texture_map[0, 1] * ys + texture_map[0, 2]
+    v = texture_map[1, 0] * xs + texture_map[1, 1] * ys + texture_map[1, 2]
+    return u, v
 
 
 #: Fixed-point iterations of a curved surface's right view: each shrinks the error by the bump's
@@ -514,8 +520,7 @@ def _render_curved(
     xs, ys = xs[box], ys[box]
     left_xs = layer.left_x_of_right(t, left_map, xs, ys) if right_view else xs
     disparity[box] = left_xs - xs if right_view else layer.disparity(t, left_map, xs, ys)
-    u = (left_map[0, 0] * left_xs + left_map[0, 1] * ys + left_map[0, 2]).astype(np.float32)
-    v = (left_map[1, 0] * left_xs + left_map[1, 1] * ys + left_map[1, 2]).astype(np.float32)
+    u, v = (coordinate.astype(np.float32) for coordinate in _to_texture(left_map, left_xs, ys))
     texture[box] = cv2.remap(layer.texture, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
     covered[box] = cv2.remap(layer.mask, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT).astype(bool)
     return texture, covered, disparity
