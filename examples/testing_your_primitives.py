@@ -27,10 +27,14 @@ def test_zero_flow_is_the_identity():
 
 
 def test_correlation_of_an_image_with_itself_peaks_at_zero_offset():
-    features = torch.randn(1, 16, 8, 12)
+    features = torch.randn(1, 16, 8, 12, generator=torch.Generator().manual_seed(0))
+    # Unit-length feature vectors: by Cauchy-Schwarz no other pixel's vector (the border repeats
+    # the edge) correlates more with a pixel's own. Raw features promise no such thing: a
+    # neighbour with a longer vector pointing the same way scores higher.
+    features = features / features.norm(dim=1, keepdim=True)
     correlation = ops.local_correlation(features, features, (1, 9))  # one row of 9 horizontal offsets
     assert correlation.shape == (1, 9, 8, 12)
-    assert bool((correlation[:, 4:5, :, 1:-1] >= correlation[:, :, :, 1:-1] - 1e-5).all())
+    assert bool((correlation[:, 4:5] >= correlation - 1e-6).all())
 
 
 def test_resize_flow_scales_the_values_with_the_grid():

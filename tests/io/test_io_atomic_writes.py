@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import textwrap
 from collections.abc import Callable
 from pathlib import Path
 
@@ -152,3 +155,47 @@ def test_interrupt_right_after_creating_the_temporary_file_removes_it(
         with AtomicFile(tmp_path / "frame.pfm"):
             pytest.fail("the block must not run")
     assert list(tmp_path.iterdir()) == []
+
+
+def run_python(code: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=120)
+
+
+def test_interrupt_that_no_try_sees_leaves_no_temporary_once_the_process_exits(tmp_path: Path) -> None:
+    # Ctrl-C landing as __exit__ is called (or in a type checker's wrapper around it): the
+    # exception leaves AtomicFile's code before any of its `try` blocks begins.
+    result = run_python(
+        f"""
+        from bidastereo.io import AtomicFile
+
+        def interrupted_exit(self, *exception):
+            raise KeyboardInterrupt
+
+        AtomicFile.__exit__ = interrupted_exit
+        with AtomicFile({str(tmp_path / "frame.pfm")!r}) as output:
+            output.temporary_path.write_bytes(b"complete but never committed")
+        """
+    )
+    assert "KeyboardInterrupt" in result.stderr, result.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_forked_child_leaves_its_parents_temporary_files_alone(tmp_path: Path) -> None:
+    result = run_python(
+        f"""
+        import os
+        from bidastereo.io import AtomicFile
+
+        output = AtomicFile({str(tmp_path / "frame.npy")!r})
+        output.open()
+        child = os.fork()
+        if child == 0:
+            raise SystemExit(0)  # a normal exit: the child's exit handlers run
+        os.waitpid(child, 0)
+        assert output.temporary_path.is_file(), "the child deleted its parent's temporary file"
+        output.temporary_path.write_bytes(b"done")
+        output.commit()
+        """
+    )
+    assert result.returncode == 0, result.stderr
+    assert [path.name for path in tmp_path.iterdir()] == ["frame.npy"]

@@ -3,11 +3,14 @@
 A writer fills a temporary file in the destination's folder and, once it is complete, renames it
 onto the destination with :func:`os.replace` (atomic on POSIX and Windows when both names are on
 one file system). A failed or interrupted write deletes the temporary file, so a reader never
-sees a partial output and an existing file is never half overwritten.
+sees a partial output and an existing file is never half overwritten. A signal's exception that
+lands where no ``try`` of :class:`AtomicFile` sees it still leaves no file: the process deletes
+its unfinished temporary files when it exits.
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 import re
 import secrets
@@ -23,6 +26,24 @@ PathLike = str | os.PathLike[str]
 
 #: What :meth:`AtomicFile.open` names its files.
 _TEMPORARY_NAME = re.compile(r"\.(?P<stem>.+)\.[0-9a-f]{12}\.tmp(\.[^.]+)?")
+
+#: The temporary files that no :meth:`AtomicFile.commit` or :meth:`AtomicFile.discard` has
+#: finished with, each with the id of the process that created it.
+_UNFINISHED: dict[Path, int] = {}
+
+
+@atexit.register
+def _remove_unfinished_temporaries() -> None:
+    """At interpreter exit, delete the temporary files this process created and left unfinished.
+
+    Ctrl-C's exception can land outside every ``try`` of :class:`AtomicFile`: as ``__exit__`` is
+    being called, or inside a run-time type checker's wrapper around one of its methods. The file
+    such an exception leaves goes here. A forked child skips the files of its parent.
+    """
+    for path, process in list(_UNFINISHED.items()):
+        if process == os.getpid():
+            path.unlink(missing_ok=True)
+            _UNFINISHED.pop(path, None)
 
 
 def check_output_path(path: Path, *, overwrite: bool) -> None:
@@ -68,10 +89,12 @@ class AtomicFile:
             raise InputError(f"the output '{self.path}' was already committed or discarded")
         while self._temporary is None:
             candidate = self.path.with_name(f".{self.path.stem}.{secrets.token_hex(6)}.tmp{self.path.suffix}")
+            _UNFINISHED[candidate] = os.getpid()  # before the file exists: no moment it is unrecorded
             try:
                 os.close(os.open(candidate, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
                 self._temporary = candidate
-            except FileExistsError:
+            except FileExistsError:  # another file's name: not ours to delete
+                _UNFINISHED.pop(candidate, None)
                 continue
             except BaseException:
                 # An interrupt raised just after the file was created must not leave it behind;
@@ -95,6 +118,7 @@ class AtomicFile:
             finally:
                 os.close(descriptor)
             os.replace(self.temporary_path, self.path)
+            _UNFINISHED.pop(self.temporary_path, None)
         except BaseException:
             self.discard()
             raise
@@ -106,6 +130,7 @@ class AtomicFile:
         self._finished = True
         if self._temporary is not None:
             self._temporary.unlink(missing_ok=True)
+            _UNFINISHED.pop(self._temporary, None)
 
     def __enter__(self) -> AtomicFile:
         try:
