@@ -16,6 +16,7 @@ from bidastereo.errors import InputError
 from bidastereo.training import (
     COMPACT_GENERAL_RECIPE,
     COMPACT_GENERAL_STREAM_2_RECIPE,
+    COMPACT_GENERAL_STREAM_3_RECIPE,
     COMPACT_GENERAL_STREAM_RECIPE,
     Recipe,
     SyntheticClips,
@@ -52,13 +53,15 @@ def test_scaled_and_cropped_clips_keep_their_ground_truth():
         assert np.median(error) < 2.0 and np.median(error) < 0.5 * np.median(shifted)
 
 
-def test_the_second_stream_stretch_draws_curved_surfaces_from_a_committed_file():
-    # Its init is a file in the repository (the first stretch's fp16 weights), not a run folder
-    # a fresh clone lacks; half of its surfaces are curved, with the ground truth still exact.
+@pytest.mark.parametrize(
+    "recipe, curved", [(COMPACT_GENERAL_STREAM_2_RECIPE, 0.5), (COMPACT_GENERAL_STREAM_3_RECIPE, 0.2)]
+)
+def test_the_later_stream_stretches_draw_curved_surfaces_from_a_committed_file(recipe: Recipe, curved: float):
+    # Their init is a file in the repository (the first stretch's fp16 weights), not a run folder
+    # a fresh clone lacks; a share of their surfaces is curved, with the ground truth still exact.
     root = Path(__file__).resolve().parents[1]
-    recipe = COMPACT_GENERAL_STREAM_2_RECIPE
     assert read_trained_metadata(root / recipe.init).metadata["recipe"]["seed"] == COMPACT_GENERAL_STREAM_RECIPE.seed
-    assert recipe.scene["curved"] == 0.5 and recipe.stream_training
+    assert recipe.scene["curved"] == curved and recipe.stream_training
     small = replace(recipe, height=64, width=96, frames=2, overlap=1, init=None, augment={},
                     scene={**recipe.scene, "photometric": False, "noise": 0.0, "curved": 1.0})
     clip = SyntheticClips(small).clip(0, 0)

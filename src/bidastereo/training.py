@@ -180,11 +180,20 @@ COMPACT_GENERAL_STREAM_2_RECIPE = replace(
     COMPACT_GENERAL_STREAM_RECIPE, steps=260, seed=700_000, init="weights/compact-general-stream-step250.safetensors",
     scene={**COMPACT_GENERAL_STREAM_RECIPE.scene, "curved": 0.5},
 )
+#: A third stretch, back from the first stretch's weights: stretch 2 (half the surfaces curved)
+#: lowered the real-frame photometric error and the quick-start EPE but raised the held-out EPE, so
+#: this one trains with a fifth of the surfaces curved, on fresh clips (seeds from 800,000).
+#: ``bidastereo train runs/compact-general-stream-3 --recipe compact-general-stream-3`` (docs/training.md).
+COMPACT_GENERAL_STREAM_3_RECIPE = replace(
+    COMPACT_GENERAL_STREAM_2_RECIPE, steps=270, seed=800_000,
+    scene={**COMPACT_GENERAL_STREAM_RECIPE.scene, "curved": 0.2},
+)
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
     "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
     "compact-general-stream": COMPACT_GENERAL_STREAM_RECIPE,
-    "compact-general-stream-2": COMPACT_GENERAL_STREAM_2_RECIPE, "default": Recipe(),
+    "compact-general-stream-2": COMPACT_GENERAL_STREAM_2_RECIPE,
+    "compact-general-stream-3": COMPACT_GENERAL_STREAM_3_RECIPE, "default": Recipe(),
 }
 
 
