@@ -21,11 +21,23 @@ TYPECHECK = os.environ.get("BIDASTEREO_TYPECHECK") == "1"
 if TYPECHECK and any(name == "bidastereo" or name.startswith("bidastereo.") for name in sys.modules):
     raise pytest.UsageError("BIDASTEREO_TYPECHECK=1, but bidastereo was imported before tests/conftest.py")
 import bidastereo  # noqa: E402,F401  (the package installs the checker itself when the variable is set)
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from requirements import skip_unless_required  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 
 DEFAULT_REFERENCE_DIR = Path(__file__).resolve().parents[2] / "shared" / "reference"
+
+
+@pytest.fixture(autouse=True)
+def _seeded_global_generators():
+    """Seed torch's and NumPy's global generators before each test: a test that draws from them
+    sees the same numbers in every run and in any order, so it passes or fails for good (an
+    example's unseeded draw, which failed for 1 seed in 5, once failed CI). Hypothesis draws its
+    own examples."""
+    torch.manual_seed(0)
+    np.random.seed(0)
+    yield
 
 
 @pytest.fixture(autouse=True)
