@@ -18,10 +18,11 @@ from bidastereo.metrics import sequence_metrics
 from bidastereo.synthetic import SceneOptions, generate_clip
 from bidastereo.training import TEST_SEED
 
-#: EPE (px) of each regression clip with the shipped file (compact-general, step 500), measured on
-#: an Intel Xeon Skylake on 2026-12-15 (the run is deterministic on a CPU), and the bound tested,
-#: 7% above. 0.2.0's file measured 6.345 and 2.965 on them.
-MEASURED_EPE = {TEST_SEED + 1000: 6.982, TEST_SEED + 1001: 2.611}
+#: EPE (px) of each regression clip with the shipped file (compact-general-stream, step 250),
+#: measured on an Intel Xeon Skylake on 2026-12-15 (the run is deterministic on a CPU), and the
+#: bound tested, 7% above. compact-general step 500 measured 6.982 and 2.611 on them, 0.2.0's
+#: file 6.345 and 2.965.
+MEASURED_EPE = {TEST_SEED + 1000: 7.473, TEST_SEED + 1001: 2.584}
 EPE_BOUND = {seed: round(1.07 * epe, 2) for seed, epe in MEASURED_EPE.items()}
 
 
@@ -55,7 +56,7 @@ def test_the_compact_model_keeps_its_accuracy_on_held_out_clips(compact):
 
 
 def test_bf16_keeps_the_compact_models_accuracy_within_two_percent(compact):
-    """The issue's bound for reduced precision; on this clip bf16 measured +0.01% EPE (docs/quality.md)."""
+    """The issue's bound for reduced precision; on this clip bf16 measured -0.19% EPE (docs/quality.md)."""
     clip = generate_clip(TEST_SEED + 1000, SceneOptions(height=128, width=160, frames=8))
     errors = {
         precision: sequence_metrics(compact.predict(clip.left, clip.right, precision=precision).disparity,
