@@ -25,6 +25,8 @@ Metrics use the usual denominators (``strict=True``), not the authors' non-zero-
 ``--card CARD.json`` writes the first checkpoint's export card: its settings as the
 ``recommended`` inference defaults and its fp32 figures against SGBM's on each set, which
 ``bidastereo train RUN --export FILE --export-metadata CARD.json`` merges into a published file.
+``--card-from REPORT.json --card CARD.json`` writes it from a saved ``--json`` report instead,
+measuring nothing.
 
 ``--carry-state-both`` runs each stream-schedule checkpoint twice, with ``carry_state`` as
 recommended and flipped, labelled by its value: what carrying the motion state across windows is
@@ -318,6 +320,17 @@ def export_card(report: dict, label: str, command: str) -> dict:
     return {"recommended": report["settings"][label], "quality": quality}
 
 
+def write_card_from_report(report_path: Path, card_path: Path) -> None:
+    """The export card of a saved report's first checkpoint (the first label of its settings).
+    Reports written before they recorded their command name it as not recorded."""
+    report = json.loads(report_path.read_text())
+    label = next(iter(report["settings"]))
+    command = report.get("command", f"benchmarks/quality.py (command not recorded; report {report_path.name})")
+    card_path.parent.mkdir(parents=True, exist_ok=True)
+    card_path.write_text(json.dumps(export_card(report, label, command), indent=2) + "\n")
+    print(f"card of {label} written to {card_path}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default="bidastereo-compact")
@@ -337,6 +350,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--card", type=Path,
                         help="write the first checkpoint's export card here (bidastereo train --export-metadata)")
+    parser.add_argument("--card-from", type=Path, metavar="REPORT.json",
+                        help="write --card from this saved --json report (its first checkpoint) and measure nothing")
     parser.add_argument("--carry-state-both", action="store_true",
                         help="also run each stream-schedule checkpoint with carry_state flipped from its recommendation")
     parser.add_argument("--precisions", type=lambda s: s.split(","), default=["fp32"],
@@ -344,13 +359,19 @@ def main() -> None:
     args = parser.parse_args()
     if args.card and args.carry_state_both:
         parser.error("--card records the recommended settings as measured: leave out --carry-state-both")
+    if args.card_from:
+        if not args.card:
+            parser.error("--card-from needs --card CARD.json, the file to write")
+        write_card_from_report(args.card_from, args.card)
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
     checkpoints = [args.checkpoint, *args.compare]
     # A file is labelled by its stem (runs/compact-0.2.0.safetensors: "compact-0.2.0"), a name by itself.
     models = {Path(c).stem if Path(c).suffix else str(c): StereoVideoModel.from_pretrained(c, device="cpu") for c in checkpoints}
+    command = "benchmarks/quality.py " + " ".join(sys.argv[1:])
     report = {"checkpoints": checkpoints, "recommended": {k: m.recommended for k, m in models.items()},
-              "machine": describe_machine(), "date": time.strftime("%Y-%m-%d")}
+              "machine": describe_machine(), "date": time.strftime("%Y-%m-%d"), "command": command}
     settings, sweeps = {}, {}
     for label, model in models.items():
         if args.sweep_clips:
@@ -380,7 +401,6 @@ def main() -> None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")
     if args.card:
-        command = "benchmarks/quality.py " + " ".join(sys.argv[1:])
         args.card.parent.mkdir(parents=True, exist_ok=True)
         args.card.write_text(json.dumps(export_card(report, next(iter(models)), command), indent=2) + "\n")
 

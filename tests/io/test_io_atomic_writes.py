@@ -155,6 +155,7 @@ def test_interrupt_right_after_creating_the_temporary_file_removes_it(
         with AtomicFile(tmp_path / "frame.pfm"):
             pytest.fail("the block must not run")
     assert list(tmp_path.iterdir()) == []
+    assert not [path for path in atomic._UNFINISHED if path.parent == tmp_path]  # nothing left to delete at exit
 
 
 def run_python(code: str) -> subprocess.CompletedProcess[str]:

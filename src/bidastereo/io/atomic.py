@@ -100,6 +100,7 @@ class AtomicFile:
                 # An interrupt raised just after the file was created must not leave it behind;
                 # the random name is this call's own, so nothing else is deleted.
                 candidate.unlink(missing_ok=True)
+                _UNFINISHED.pop(candidate, None)
                 raise
         return self._temporary
 
