@@ -320,15 +320,25 @@ def export_card(report: dict, label: str, command: str) -> dict:
     return {"recommended": report["settings"][label], "quality": quality}
 
 
-def write_card_from_report(report_path: Path, card_path: Path) -> None:
-    """The export card of a saved report's first checkpoint (the first label of its settings).
-    Reports written before they recorded their command name it as not recorded."""
-    report = json.loads(report_path.read_text())
-    label = next(iter(report["settings"]))
-    command = report.get("command", f"benchmarks/quality.py (command not recorded; report {report_path.name})")
+def write_card(card_path: Path, report: dict, label: str, command: str) -> None:
     card_path.parent.mkdir(parents=True, exist_ok=True)
     card_path.write_text(json.dumps(export_card(report, label, command), indent=2) + "\n")
-    print(f"card of {label} written to {card_path}")
+
+
+def card_from_report(report_path: Path, card_path: Path) -> str:
+    """Write the export card of a saved report's first checkpoint (the first label of its
+    settings); returns the label. Reports written before they recorded their command name it as
+    not recorded. A report with no fp32 run of that checkpoint, or one run with
+    ``--carry-state-both`` (its labels are not the recommended settings), is refused."""
+    report = json.loads(report_path.read_text())
+    label = next(iter(report["settings"]))
+    if "carry_state" in label:
+        raise SystemExit(f"{report_path}: a --carry-state-both report; its settings are not all the recommended ones")
+    if not any(f"{label} (fp32)" in {row["method"] for row in report[name]["rows"]} for name in CARD_SETS if name in report):
+        raise SystemExit(f"{report_path}: no fp32 run of {label} on a ground-truth set; a card records fp32 figures")
+    command = report.get("command", f"benchmarks/quality.py (command not recorded; report {report_path.name})")
+    write_card(card_path, report, label, command)
+    return label
 
 
 def main() -> None:
@@ -362,7 +372,8 @@ def main() -> None:
     if args.card_from:
         if not args.card:
             parser.error("--card-from needs --card CARD.json, the file to write")
-        write_card_from_report(args.card_from, args.card)
+        label = card_from_report(args.card_from, args.card)
+        print(f"card of {label} written to {args.card}")
         return
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -401,8 +412,7 @@ def main() -> None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")
     if args.card:
-        args.card.parent.mkdir(parents=True, exist_ok=True)
-        args.card.write_text(json.dumps(export_card(report, next(iter(models)), command), indent=2) + "\n")
+        write_card(args.card, report, next(iter(models)), command)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ from bidastereo.metrics import aggregate_metrics, sequence_metrics
 
 FRAMES, HEIGHT, WIDTH = 3, 40, 48
 # One torch thread: runs in separate processes are compared bit for bit, and with more threads they
-# have differed at the rounding level (3e-6 px, the first window's frames of one CI run; docs/cli.md).
+# have differed at the rounding level (3e-6 px, the first window's frames of one CI run; docs/distributed.md).
 SETTINGS = ["--iters", "2", "--window", "2", "--flow", "dis", "--threads", "1"]
 FOCAL, BASELINE = 50.0, 0.1
 

@@ -56,7 +56,8 @@ def test_the_compact_model_keeps_its_accuracy_on_held_out_clips(compact):
 
 
 def test_bf16_keeps_the_compact_models_accuracy_within_two_percent(compact):
-    """The issue's bound for reduced precision; on this clip bf16 measured -0.19% EPE (docs/quality.md)."""
+    """The issue's bound for reduced precision; on this clip the shipped file's bf16 measured -0.19%
+    EPE (docs/quality.md has bf16 on the benchmark's sets)."""
     clip = generate_clip(TEST_SEED + 1000, SceneOptions(height=128, width=160, frames=8))
     errors = {
         precision: sequence_metrics(compact.predict(clip.left, clip.right, precision=precision).disparity,

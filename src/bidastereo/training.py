@@ -163,8 +163,8 @@ COMPACT_GENERAL_RECIPE = Recipe(
     scene={"rich_textures": True, "shared_texture": 0.3, "disparity_range": (1.0, 56.0), "textureless": 0.1},
     augment={"render_scale": (1.0, 2.0), "blur": 0.3, "noise": 0.3, "jpeg": 0.3, "max_vertical": 1.0, "eraser": 0.3},
 )
-#: Stream training of the shipped ``compact-general`` weights (155c21d's packaged file) on the same
-#: data: two 5-frame windows per clip sharing 2 frames, the second carrying the first's motion
+#: Stream training of the ``compact-general`` step-500 weights (155c21d's packaged file; this
+#: stage's first run is the shipped ``bidastereo-compact``) on the same data: two 5-frame windows per clip sharing 2 frames, the second carrying the first's motion
 #: state, so that carried state and window boundaries are trained. fp32, batch 1 (two windows cost
 #: what batch 2 of one window did). ``bidastereo train runs/compact-general-stream --recipe
 #: compact-general-stream`` (docs/training.md).

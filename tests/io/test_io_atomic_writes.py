@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -181,6 +182,22 @@ def test_interrupt_that_no_try_sees_leaves_no_temporary_once_the_process_exits(t
     assert list(tmp_path.iterdir()) == []
 
 
+def test_an_unfinished_temporary_of_a_relative_path_is_deleted_after_a_change_of_folder(tmp_path: Path) -> None:
+    result = run_python(
+        f"""
+        import os
+        from bidastereo.io import AtomicFile
+
+        os.chdir({str(tmp_path)!r})
+        AtomicFile("frame.pfm").open()  # never committed nor discarded
+        os.chdir("/")
+        """
+    )
+    assert result.returncode == 0, result.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 def test_a_forked_child_leaves_its_parents_temporary_files_alone(tmp_path: Path) -> None:
     result = run_python(
         f"""

@@ -88,7 +88,9 @@ class AtomicFile:
         if self._finished:
             raise InputError(f"the output '{self.path}' was already committed or discarded")
         while self._temporary is None:
-            candidate = self.path.with_name(f".{self.path.stem}.{secrets.token_hex(6)}.tmp{self.path.suffix}")
+            # Absolute, so that the record still names it after a change of working folder.
+            name = f".{self.path.stem}.{secrets.token_hex(6)}.tmp{self.path.suffix}"
+            candidate = self.path.absolute().with_name(name)
             _UNFINISHED[candidate] = os.getpid()  # before the file exists: no moment it is unrecorded
             try:
                 os.close(os.open(candidate, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
