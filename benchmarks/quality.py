@@ -299,7 +299,11 @@ CARD_SETS = {"unseen": "unseen_raycast", "quick_start": "quick_start", "held_out
 def export_card(report: dict, label: str, command: str) -> dict:
     """What ``bidastereo train --export-metadata`` merges into a published file: the checkpoint
     ``label``'s settings as its ``recommended`` inference defaults, and its fp32 figures against
-    SGBM's dense ones on each set of ``report`` (a run of this script)."""
+    SGBM's dense ones on each set of ``report`` (a run of this script). Raises ``SystemExit``
+    naming the problem when the report has no fp32 run of ``label`` on a ground-truth set."""
+    model_row = f"{label} (fp32)"
+    if not any(model_row in {row["method"] for row in report[name]["rows"]} for name in CARD_SETS if name in report):
+        raise SystemExit(f"no fp32 run of {label} on a ground-truth set in the report; a card records fp32 figures")
     quality = {"benchmark": f"{command}, {report['date']}", "machine": report["machine"]}
     metrics = ("epe", "bad1", "tepe", "tbad1")
     for name, card_name in CARD_SETS.items():
@@ -309,7 +313,7 @@ def export_card(report: dict, label: str, command: str) -> dict:
         sgbm = next(method for method in rows if method.startswith("SGBM dense"))
         quality[card_name] = {
             "clips": report[name]["clips"], "frames": report[name]["frames"], "size": report[name]["size"],
-            "model": {key: rows[f"{label} (fp32)"][key] for key in metrics},
+            "model": {key: rows[model_row][key] for key in metrics},
             "sgbm_dense": {key: rows[sgbm][key] for key in metrics},
             "sgbm": sgbm,
         }
@@ -328,14 +332,12 @@ def write_card(card_path: Path, report: dict, label: str, command: str) -> None:
 def card_from_report(report_path: Path, card_path: Path) -> str:
     """Write the export card of a saved report's first checkpoint (the first label of its
     settings); returns the label. Reports written before they recorded their command name it as
-    not recorded. A report with no fp32 run of that checkpoint, or one run with
-    ``--carry-state-both`` (its labels are not the recommended settings), is refused."""
+    not recorded. A report run with ``--carry-state-both`` (its labels are not the recommended
+    settings) is refused, as is one without an fp32 run (:func:`export_card`)."""
     report = json.loads(report_path.read_text())
     label = next(iter(report["settings"]))
     if "carry_state" in label:
         raise SystemExit(f"{report_path}: a --carry-state-both report; its settings are not all the recommended ones")
-    if not any(f"{label} (fp32)" in {row["method"] for row in report[name]["rows"]} for name in CARD_SETS if name in report):
-        raise SystemExit(f"{report_path}: no fp32 run of {label} on a ground-truth set; a card records fp32 figures")
     command = report.get("command", f"benchmarks/quality.py (command not recorded; report {report_path.name})")
     write_card(card_path, report, label, command)
     return label

@@ -164,10 +164,11 @@ COMPACT_GENERAL_RECIPE = Recipe(
     augment={"render_scale": (1.0, 2.0), "blur": 0.3, "noise": 0.3, "jpeg": 0.3, "max_vertical": 1.0, "eraser": 0.3},
 )
 #: Stream training of the ``compact-general`` step-500 weights (155c21d's packaged file; this
-#: stage's first run is the shipped ``bidastereo-compact``) on the same data: two 5-frame windows per clip sharing 2 frames, the second carrying the first's motion
-#: state, so that carried state and window boundaries are trained. fp32, batch 1 (two windows cost
-#: what batch 2 of one window did). ``bidastereo train runs/compact-general-stream --recipe
-#: compact-general-stream`` (docs/training.md).
+#: stage's first run is the shipped ``bidastereo-compact``) on the same data: two 5-frame windows
+#: per clip sharing 2 frames, the second carrying the first's motion state, so that carried state
+#: and window boundaries are trained. fp32, batch 1 (two windows cost what batch 2 of one window
+#: did). ``bidastereo train runs/compact-general-stream --recipe compact-general-stream``
+#: (docs/training.md).
 COMPACT_GENERAL_STREAM_RECIPE = replace(
     COMPACT_GENERAL_RECIPE, steps=250, batch_size=1, learning_rate=1e-4, stream_training=True, overlap=2, seed=600_000,
     init="runs/compact-general-500.safetensors",
