@@ -59,13 +59,24 @@ class StereoConfig:
     gru_wide_kernel: int = 15  # first layer of the horizontal gates
     gru_kernel: int = 5  # every other GRU kernel, spatial and temporal
     head_dim: int = 256  # hidden width of the disparity and mask heads
-    upsample_rate: int = 4  # convex upsampling rate of every scale
+    upsample_rate: int = 4  # convex upsampling rate of every scale: the finest scale's reciprocal
+    # The cascade's resolutions, coarse to fine, as reciprocals of the frame size: the released
+    # (16, 8, 4) refines at 1/16, 1/8 and 1/4; (16, 8) ends at 1/8 with 8x convex upsampling.
+    scales: tuple[int, ...] = (16, 8, 4)
+    # The disparity head's first 3x3x3 convolution as a 1x3x3 (space) then a 3x1x1 (time) one.
+    factored_head: bool = False
 
     def __post_init__(self) -> None:
         _require(self.hidden_dim + self.context_dim == self.encoder.output_dim,
                  "stereo hidden_dim + context_dim must equal the feature encoder's output_dim")
         sizes = {h * w for h, w in self.correlation_windows}
         _require(len(sizes) == 1, "both correlation windows must have the same number of offsets")
+        _require(len(self.scales) >= 1 and all(s in (4, 8, 16, 32) for s in self.scales)
+                 and list(self.scales) == sorted(set(self.scales), reverse=True),
+                 f"scales must be distinct values of 4, 8, 16, 32 from coarse to fine, got {self.scales}")
+        _require(self.upsample_rate == self.scales[-1],
+                 f"upsample_rate ({self.upsample_rate}) must equal the finest scale ({self.scales[-1]}): "
+                 "the last convex upsampling reaches the full resolution")
 
     @property
     def corr_dim(self) -> int:
@@ -106,6 +117,33 @@ class BiDAStereoConfig:
             motion_corr_dim=96,
             motion_flow_dims=(64, 32),
             head_dim=128,
+        )
+        return cls(stereo=stereo, iters=8, min_padded_size=32)
+
+    @classmethod
+    def fast(cls) -> BiDAStereoConfig:
+        """A compact model at about a tenth of :meth:`compact`'s arithmetic per frame (0.54 M parameters).
+
+        The paper's blocks all stay (TFCL, the motion-propagation update with its bidirectional
+        alignment, the cascade), but the cascade ends at 1/8 with 8x convex upsampling, the
+        horizontal gates' first kernel is 7 wide instead of 15, the disparity head is factored
+        into space and time, and every width is narrower. Runs with a weight-free flow backend.
+        """
+        encoder = EncoderConfig(widths=(16, 32, 48), output_dim=64)
+        stereo = StereoConfig(
+            encoder=encoder,
+            hidden_dim=32,
+            context_dim=32,
+            motion_state_dim=16,
+            motion_dim=48,
+            corr_group_dim=32,
+            motion_corr_dim=64,
+            motion_flow_dims=(32, 16),
+            gru_wide_kernel=7,
+            head_dim=64,
+            upsample_rate=8,
+            scales=(16, 8),
+            factored_head=True,
         )
         return cls(stereo=stereo, iters=8, min_padded_size=32)
 

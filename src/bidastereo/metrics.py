@@ -379,6 +379,57 @@ def photometric_error(
     return PixelScore.pooled(scores)
 
 
+def edge_band(disparity: ArrayLike, *, jump: float = 1.0, radius: int = 2) -> torch.Tensor:
+    """Pixels within ``radius`` px (Chebyshev) of a disparity discontinuity: boolean, like ``disparity``.
+
+    A discontinuity lies between two 4-neighbours whose disparities differ by more than
+    ``jump`` px; both get marked, then the marks grow by ``radius``. Depth edges are where a
+    blurred disparity errs and where its flicker comes from, so the error inside this band
+    (see :func:`edge_band_epe`) tells how sharp a method's edges are. ``disparity`` is
+    ``[T, H, W]`` or ``[H, W]`` (finite); the result is a CPU tensor of its shape.
+    """
+    maps = _to_tensor(disparity, "disparity", allow_bool=False).double()
+    if maps.dim() not in (2, 3):
+        raise ShapeError(f"disparity must be [H, W] or [T, H, W], got shape {tuple(maps.shape)}")
+    _check_finite(maps, "disparity")
+    if jump <= 0 or radius < 0:
+        raise InputError(f"edge_band needs jump > 0 and radius >= 0, got jump={jump}, radius={radius}")
+    frames = maps.reshape(-1, 1, *maps.shape[-2:])
+    marks = torch.zeros_like(frames, dtype=torch.bool)
+    across = (frames[..., :, 1:] - frames[..., :, :-1]).abs() > jump
+    down = (frames[..., 1:, :] - frames[..., :-1, :]).abs() > jump
+    marks[..., :, 1:] |= across
+    marks[..., :, :-1] |= across
+    marks[..., 1:, :] |= down
+    marks[..., :-1, :] |= down
+    if radius:
+        marks = torch.nn.functional.max_pool2d(marks.float(), 2 * radius + 1, stride=1, padding=radius) > 0
+    return marks.reshape(maps.shape)
+
+
+def edge_band_epe(
+    prediction: ArrayLike, ground_truth: ArrayLike, valid: ArrayLike | None = None, *, jump: float = 1.0, radius: int = 2
+) -> PixelScore:
+    """End-point error inside :func:`edge_band` of the ground truth (and ``valid``, if given).
+
+    ``prediction``, ``ground_truth`` and ``valid`` are ``[T, H, W]`` (or ``[H, W]``); the score
+    pools every pixel of the band over all frames.
+    """
+    predicted = _to_tensor(prediction, "prediction", allow_bool=False).double()
+    truth = _to_tensor(ground_truth, "ground_truth", allow_bool=False).double()
+    if predicted.shape != truth.shape:
+        raise ShapeError(f"prediction has shape {tuple(predicted.shape)} but ground_truth has {tuple(truth.shape)}")
+    _check_finite(predicted, "prediction")
+    band = edge_band(truth, jump=jump, radius=radius)
+    if valid is not None:
+        mask = _as_mask(valid)
+        if mask.shape != band.shape:
+            raise ShapeError(f"valid has shape {tuple(valid.shape)} but ground_truth has {tuple(truth.shape)}")
+        band &= mask
+    errors = (predicted - truth).abs()[band]
+    return PixelScore(float(errors.mean()) if errors.numel() else math.nan, int(errors.numel()), band.numel())
+
+
 def _summarise(kind: str, errors: torch.Tensor, *, strict: bool) -> dict[str, float]:
     """Mean and bad-pixel percentages of a 1-D tensor of per-pixel errors."""
     names = [metric_name(kind, threshold) for threshold in (None, *BAD_PIXEL_THRESHOLDS)]

@@ -42,6 +42,7 @@ from .flow.base import check_flow_output
 from .io.atomic import AtomicFile, write_bytes_atomically
 from .io.ground_truth import DisparityFormat
 from .machine import describe_machine
+from .metrics import edge_band
 from .network import BiDAStereoNet
 from .precision import PRECISIONS, autocast
 from .synthetic import SceneOptions, generate_clip
@@ -70,7 +71,7 @@ def _tuples(options: dict) -> dict:
 class Recipe:
     """Everything that decides a training run's result (saved with it, checked on resume)."""
 
-    config: str = "compact"  # "compact", "official", or a path to a JSON of BiDAStereoConfig.to_dict()
+    config: str = "compact"  # "compact", "fast", "official", or a path to a JSON of BiDAStereoConfig.to_dict()
     steps: int = 3000
     batch_size: int = 1
     frames: int = 5
@@ -82,6 +83,7 @@ class Recipe:
     warmup: float = 0.05  # fraction of the steps the one-cycle schedule spends rising
     clip_grad: float = 1.0
     loss_gamma: float = 0.9
+    edge_weight: float = 0.0  # extra loss weight of pixels within 2 px of a ground-truth disparity jump of > 1 px
     max_disparity: float = 192.0  # ground truth above this (or non-finite) is not supervised
     flow: str = "dis"
     precision: str = "bf16"  # autocast type: "bf16" (CPU or CUDA), "fp16" (CUDA), "fp32"
@@ -114,6 +116,8 @@ class Recipe:
             raise InputError(f"stream training needs 1 <= overlap < frames, got overlap {self.overlap}")
         if self.data_format not in get_args(DisparityFormat):
             raise InputError(f"data_format must be one of {get_args(DisparityFormat)}, got {self.data_format!r}")
+        if not (isinstance(self.edge_weight, (int, float)) and 0 <= self.edge_weight < float("inf")):
+            raise InputError(f"edge_weight must be a finite number >= 0, got {self.edge_weight!r}")
         if not 0 < self.warmup < 1:
             raise InputError(f"warmup must be a fraction in (0, 1), got {self.warmup}")
         unknown = set(self.scene) - set(SceneOptions.__dataclass_fields__)
@@ -137,6 +141,8 @@ class Recipe:
             return BiDAStereoConfig.compact()
         if self.config == "official":
             return BiDAStereoConfig()
+        if self.config == "fast":
+            return BiDAStereoConfig.fast()
         path = Path(self.config)
         try:
             return BiDAStereoConfig.from_dict(json.loads(path.read_text()))
@@ -189,12 +195,23 @@ COMPACT_GENERAL_STREAM_3_RECIPE = replace(
     COMPACT_GENERAL_STREAM_2_RECIPE, steps=270, seed=800_000,
     scene={**COMPACT_GENERAL_STREAM_RECIPE.scene, "curved": 0.2},
 )
+#: The fast compact model (``BiDAStereoConfig.fast()``, issue 24), first stretch: from scratch on
+#: ``compact-general``'s data with larger crops, disparities up to 96 px, a fifth of the surfaces
+#: curved, 8 iterations (8 at 1/8, 4 at 1/16) and the loss doubled near depth edges. fp32 (the
+#: CPUs it was trained on have no bf16 arithmetic).
+#: ``bidastereo train runs/fast --recipe fast`` (docs/training.md).
+FAST_RECIPE = Recipe(
+    config="fast", steps=600, batch_size=2, frames=5, height=192, width=256, iters=8, learning_rate=4e-4,
+    warmup=0.05, precision="fp32", seed=900_000, checkpoint_every=25, validate_every=100, edge_weight=1.0,
+    scene={**COMPACT_GENERAL_RECIPE.scene, "disparity_range": (1.0, 96.0), "curved": 0.2},
+    augment=COMPACT_GENERAL_RECIPE.augment,
+)
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
     "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
     "compact-general-stream": COMPACT_GENERAL_STREAM_RECIPE,
     "compact-general-stream-2": COMPACT_GENERAL_STREAM_2_RECIPE,
-    "compact-general-stream-3": COMPACT_GENERAL_STREAM_3_RECIPE, "default": Recipe(),
+    "compact-general-stream-3": COMPACT_GENERAL_STREAM_3_RECIPE, "fast": FAST_RECIPE, "default": Recipe(),
 }
 
 
@@ -326,14 +343,21 @@ class _Crop:
 
 
 # ----------------------------------------------------------------------------- loss and forward
-def sequence_loss(predictions: Sequence[Tensor], disparity: Tensor, valid: Tensor, gamma: float = 0.9) -> Tensor:
+def sequence_loss(
+    predictions: Sequence[Tensor], disparity: Tensor, valid: Tensor, gamma: float = 0.9, edge_weight: float = 0.0
+) -> Tensor:
     """The paper's loss: ``sum_i gamma ** (N - 1 - i) * mean |d_i - d_gt|`` over supervised pixels.
 
     ``predictions`` are the cascade's ``[bT, 1, H, W]`` signed x flows (disparity is their
-    negation), ``disparity``/``valid`` ``[bT, H, W]``.
+    negation), ``disparity``/``valid`` ``[bT, H, W]``. ``edge_weight > 0`` weighs the pixels
+    near depth edges (:func:`~bidastereo.metrics.edge_band` of the ground truth) by
+    ``1 + edge_weight``: a weighted mean, so the loss keeps its scale.
     """
     count = len(predictions)
     mask = valid.unsqueeze(1).float()
+    if edge_weight:
+        band = edge_band(torch.where(valid, disparity, torch.zeros_like(disparity)).detach()).to(mask.device)
+        mask = mask * (1 + edge_weight * band.unsqueeze(1).float())
     total = mask.sum().clamp_min(1.0)
     loss = disparity.new_zeros(())
     for i, prediction in enumerate(predictions):
@@ -403,7 +427,9 @@ def _window_loss(network, backend, batch: Batch, frames: slice, recipe: Recipe, 
     left, right = batch.left[:, frames], batch.right[:, frames]
     disparity, valid = batch.disparity[:, frames], batch.valid[:, frames]
     output = window_predictions(network, backend, left, right, recipe.iters, initial_motion_state=initial_motion_state)
-    loss = sequence_loss(output.predictions, disparity.flatten(0, 1), valid.flatten(0, 1), recipe.loss_gamma)
+    loss = sequence_loss(
+        output.predictions, disparity.flatten(0, 1), valid.flatten(0, 1), recipe.loss_gamma, recipe.edge_weight
+    )
     return loss, output, _epe(output.predictions[-1], disparity, valid)
 
 

@@ -64,8 +64,8 @@ def update_calls(networks, golden_forward):
     calls = []
     original = network.update_block.forward
 
-    def spy(hidden, context, corr, disparity, *rest):
-        result = original(hidden, context, corr, disparity, *rest)
+    def spy(hidden, context, corr, disparity, *rest, **options):
+        result = original(hidden, context, corr, disparity, *rest, **options)
         calls.append({"net_in": hidden, "corr": corr, "flow_in": disparity, "net_out": result[0]})
         return result
 

@@ -27,7 +27,7 @@ class CascadeOutput:
 
     disparity_flow: Tensor  # [bT, 1, H, W] signed x flow of the last iteration (disparity = -x)
     predictions: tuple[Tensor, ...]  # every iteration's [bT, 1, H, W], only if asked for
-    motion_state_1_16: Tensor  # [bT, 48, h16, w16] motion state at the end of the 1/16 stage
+    motion_state_1_16: Tensor  # [bT, 48, h16, w16] motion state at the end of the coarsest (1/16) stage
 
 
 @dataclass(frozen=True)
@@ -72,24 +72,30 @@ class BiDAStereoNet(nn.Module):
         initial_motion_state: Float[Tensor, "batch_frames state height//4 width//4"] | None = None,
         all_predictions: bool = False,
     ) -> CascadeOutput:
-        """The cascade 1/16 -> 1/8 -> 1/4 with ``iters // 2``, ``iters // 2`` and ``iters`` iterations.
+        """The cascade over ``config.stereo.scales``: ``iters`` iterations at the finest scale,
+        ``iters // 2`` at each coarser one (released: 1/16 -> 1/8 -> 1/4).
 
         Features are ``[b * T, C, h4, w4]``, flows ``[b * (T - 1), 2, h4, w4]`` (1/4-res pixels).
-        ``initial_motion_state`` (``[bT, 48, h16, w16]``) replaces the learned initial state at
-        1/16, for a caller that carries state between windows.
+        ``initial_motion_state`` (``[bT, state, h, w]`` at the coarsest scale) replaces the
+        learned initial state there, for a caller that carries state between windows.
         """
-        coarse, middle, fine = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames)
+        scales = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames)
         full_size = (4 * left_features.shape[-2], 4 * left_features.shape[-1])
         predictions: list[Tensor] | None = [] if all_predictions else None
-        disparity = torch.zeros_like(coarse.hidden[:, :2], dtype=torch.float32)  # an accumulator: float32 always
-        # 1/16: upsampled disparity u is at 1/4 resolution (x4 to full); 1/8: at 1/2 (x2); 1/4: full.
-        upsampled, state = self._run_scale(coarse, iters // 2, disparity, initial_motion_state, frames, predictions, full_size)
-        state_1_16 = state
-        for scale, count in ((middle, iters // 2), (fine, iters)):
-            size = scale.hidden.shape[-2:]
-            disparity = resize_flow(upsampled, size, size[0] / upsampled.shape[-2])
-            upsampled, state = self._run_scale(scale, count, disparity, resize(state, size), frames, predictions, full_size)
-        return CascadeOutput(upsampled[:, :1], tuple(predictions or ()), state_1_16)
+        disparity = torch.zeros_like(scales[0].hidden[:, :2], dtype=torch.float32)  # an accumulator: float32 always
+        # Each scale's convex upsampling multiplies its resolution by upsample_rate (the finest
+        # scale's reciprocal): released, 1/16 -> 1/4, 1/8 -> 1/2, 1/4 -> full.
+        state = initial_motion_state
+        state_coarsest = None
+        for index, scale in enumerate(scales):
+            count = iters if index == len(scales) - 1 else iters // 2
+            if index:
+                size = scale.hidden.shape[-2:]
+                disparity = resize_flow(upsampled, size, size[0] / upsampled.shape[-2])
+                state = resize(state, size)
+            upsampled, state = self._run_scale(scale, count, disparity, state, frames, predictions, full_size)
+            state_coarsest = state if index == 0 else state_coarsest
+        return CascadeOutput(upsampled[:, :1], tuple(predictions or ()), state_coarsest)
 
     def _run_scale(
         self,
@@ -108,11 +114,13 @@ class BiDAStereoNet(nn.Module):
             window = self.config.stereo.correlation_windows[step % 2]  # 1x9 on even, 3x3 on odd steps
             disparity = torch.stack((disparity[:, 0], torch.zeros_like(disparity[:, 1])), dim=1)  # search along x
             corr = scale.correlation(disparity, window)
+            upsample = predictions is not None or step == count - 1
             hidden, mask, delta, state = self.update_block(
-                hidden, scale.context, corr, disparity, state, scale.flow_forward, scale.flow_backward, frames
+                hidden, scale.context, corr, disparity, state, scale.flow_forward, scale.flow_backward, frames,
+                with_mask=upsample,
             )
             disparity = disparity + delta
-            if predictions is not None or step == count - 1:
+            if upsample:
                 upsampled = convex_upsample(disparity, mask, rate)
             if predictions is not None:
                 factor = full_size[0] // upsampled.shape[-2]
@@ -122,8 +130,8 @@ class BiDAStereoNet(nn.Module):
 
     def build_scales(
         self, left: Tensor, right: Tensor, flow_forward: Tensor, flow_backward: Tensor, frames: int
-    ) -> tuple[Scale, Scale, Scale]:
-        """Right bank, context and flows at 1/16, 1/8 and 1/4 (spec section 3)."""
+    ) -> tuple[Scale, ...]:
+        """Right bank, context and flows at each of ``config.stereo.scales``, coarse to fine (spec 3)."""
         stereo = self.config.stereo
         from_previous, from_next = align_neighbours(right, flow_forward, flow_backward, frames)
         bank = (right, from_previous, from_next)
@@ -131,7 +139,7 @@ class BiDAStereoNet(nn.Module):
         hidden, context = torch.tanh(hidden), torch.relu(context)
         h4, w4 = left.shape[-2:]
         scales = []
-        for pool in (4, 2, 1):
+        for pool in (scale // 4 for scale in stereo.scales):
             size = (h4 // pool, w4 // pool)
             scales.append(
                 Scale(

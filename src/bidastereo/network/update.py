@@ -90,15 +90,28 @@ class SeparableConvGRU3D(nn.Module):
 
 
 class DisparityHead3D(nn.Module):
-    """GRU state ``[b, C, T, h, w]`` -> disparity update ``[b, 2, T, h, w]`` (3x3x3 convolutions)."""
+    """GRU state ``[b, C, T, h, w]`` -> disparity update ``[b, 2, T, h, w]`` (3x3x3 convolutions).
 
-    def __init__(self, input_dim: int, hidden_dim: int) -> None:
+    ``factored``: the first convolution as a 1x3x3 one then a 3x1x1 one (``conv1``,
+    ``conv1_time``; no nonlinearity between, so the same receptive field at about a third of
+    the arithmetic for equal widths).
+    """
+
+    def __init__(self, input_dim: int, hidden_dim: int, factored: bool = False) -> None:
         super().__init__()
-        self.conv1 = Conv3d(input_dim, hidden_dim, 3, padding=1)
+        if factored:
+            self.conv1 = Conv3d(input_dim, hidden_dim, (1, 3, 3), padding=(0, 1, 1))
+            self.conv1_time = Conv3d(hidden_dim, hidden_dim, (3, 1, 1), padding=(1, 0, 0))
+        else:
+            self.conv1 = Conv3d(input_dim, hidden_dim, 3, padding=1)
+            self.conv1_time = None
         self.conv2 = Conv3d(hidden_dim, 2, 3, padding=1)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.conv2(F.relu(self.conv1(x)))
+        x = self.conv1(x)
+        if self.conv1_time is not None:
+            x = self.conv1_time(x)
+        return self.conv2(F.relu(x))
 
 
 class MotionPropagationUpdate(nn.Module):
@@ -110,7 +123,7 @@ class MotionPropagationUpdate(nn.Module):
         self.gru = SeparableConvGRU3D(
             config.hidden_dim, config.context_dim + config.motion_dim, config.gru_wide_kernel, config.gru_kernel
         )
-        self.flow_head = DisparityHead3D(config.hidden_dim, config.head_dim)
+        self.flow_head = DisparityHead3D(config.hidden_dim, config.head_dim, config.factored_head)
         self.mask = nn.Sequential(
             Conv2d(config.hidden_dim, config.head_dim, 3, padding=1),
             nn.ReLU(),
@@ -127,10 +140,13 @@ class MotionPropagationUpdate(nn.Module):
         flow_forward: Tensor,
         flow_backward: Tensor,
         frames: int,
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        *,
+        with_mask: bool = True,
+    ) -> tuple[Tensor, Tensor | None, Tensor, Tensor]:
+        """``with_mask=False`` skips the upsampling mask (``None``): nothing else depends on it."""
         motion, motion_state = self.encoder(motion_state, flow_forward, flow_backward, disparity, corr, frames)
         x = rearrange(torch.cat([context, motion], dim=1), "(b t) c h w -> b c t h w", t=frames)
         hidden = self.gru(rearrange(hidden, "(b t) c h w -> b c t h w", t=frames), x)
         delta = rearrange(self.flow_head(hidden), "b c t h w -> (b t) c h w")
         hidden = rearrange(hidden, "b c t h w -> (b t) c h w")
-        return hidden, 0.25 * self.mask(hidden), delta, motion_state
+        return hidden, 0.25 * self.mask(hidden) if with_mask else None, delta, motion_state
