@@ -1,7 +1,8 @@
 """Peak resident memory of streaming N synthetic frames (a subprocess of test_streaming).
 
-Usage: ``python memory_probe.py NUM_FRAMES`` prints the peak RSS in KiB. Frames come from a
-generator, so the only thing that could grow with N is what the engine keeps.
+Usage: ``python memory_probe.py NUM_FRAMES [online]`` prints the peak RSS in KiB; ``online``
+pushes the frames one pair at a time into ``model.online(lookahead=1)`` instead. Frames come
+from a generator, so the only thing that could grow with N is what the engine keeps.
 """
 
 import resource
@@ -21,7 +22,12 @@ def main() -> None:
     count = int(sys.argv[1])
     torch.set_num_threads(1)
     model = tiny_model()
-    emitted = sum(1 for _ in model.stream(frames(count, 1), frames(count, 2), iters=2, window=4, overlap=1))
+    if sys.argv[2:] == ["online"]:
+        live = model.online(lookahead=1, iters=2, window=4, carry_state=True)
+        emitted = sum(len(live.push(left, right)) for left, right in zip(frames(count, 1), frames(count, 2)))
+        emitted += len(live.close())
+    else:
+        emitted = sum(1 for _ in model.stream(frames(count, 1), frames(count, 2), iters=2, window=4, overlap=1))
     if emitted != count:
         raise SystemExit(f"emitted {emitted} frames of {count}")
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)

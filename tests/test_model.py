@@ -128,11 +128,11 @@ def test_bad_input_gets_one_clear_error(random_model, left, right, error, messag
             InputError,
             "overlap must be in [0, 4] (0 <= overlap < window) for window 5, got 5",
         ),
-        ({"schedule": "fastest"}, InputError, "unknown schedule 'fastest'; valid names: 'stream', 'official'"),
+        ({"schedule": "fastest"}, InputError, "unknown schedule 'fastest'; valid names: 'stream', 'official', 'online'"),
         (
             {"schedule": "official", "window": 4, "carry_state": True},
             InputError,
-            "carry_state=True needs schedule='stream': the official schedule's windows are independent",
+            "carry_state=True needs schedule='stream' or 'online': the official schedule's windows are independent",
         ),
         ({"carry_state": "yes"}, InputError, "carry_state must be True, False or None, got 'yes'"),
         ({"flow": "nope"}, FlowBackendError, "unknown flow backend 'nope'; registered backends: 'dis', 'raft'"),

@@ -29,6 +29,7 @@ from .flow import FlowBackend, create_flow_backend
 from .hub import resolve_checkpoint
 from .inputs import known_length, stereo_pairs
 from .network import RAFT, BiDAStereoNet
+from .online import OnlineStream, run_online
 from .ops import Padding
 from .precision import check_precision
 from .schedule import Schedule
@@ -253,6 +254,7 @@ class StereoVideoModel:
         motion_states: Mapping[int, Mapping[int, Tensor]] | None = None,
         on_motion_states: Callable[[int, Mapping[int, Tensor]], None] | None = None,
         refine_from: int = 0,
+        lookahead: int | None = None,
     ) -> Iterator[tuple[int, Disparity]]:
         """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
 
@@ -273,12 +275,18 @@ class StereoVideoModel:
         Windows that start before frame ``refine_from`` only compute the features and flows
         the later windows reuse, and yield nothing (the warm-up windows of such a restart); the
         first window after them yields from its first frame on, as a video's first window does.
+        ``schedule="online"`` (with ``lookahead``) is the engine of :meth:`online` over the input,
+        and takes none of those three.
         """
         plan, options, backend = self._settings(
-            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32
+            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead
         )
         if isinstance(refine_from, bool) or not isinstance(refine_from, int) or refine_from < 0:
             raise InputError(f"refine_from must be a frame index (an integer >= 0), got {refine_from!r}")
+        if plan.name == "online" and (motion_states is not None or on_motion_states is not None or refine_from):
+            raise InputError(
+                "motion_states, on_motion_states and refine_from restart 'stream' runs; the 'online' schedule takes none"
+            )
         return self._stream(left, right, plan, options, backend, progress, motion_states, on_motion_states, refine_from)
 
     def _stream(
@@ -302,22 +310,15 @@ class StereoVideoModel:
         def padding_for(height: int, width: int) -> Padding:
             return Padding.for_size(height, width, multiple, minimum)
 
+        if plan.name == "online":
+            outputs = run_online(pairs, plan, self.network, backend, self.device, options)
+        else:
+            outputs = run_schedule(
+                pairs, plan, self.network, backend, self.device, options, padding_for, motion_states,
+                on_motion_states, refine_from,
+            )  # fmt: skip
         try:
-            for done, (index, disparity) in enumerate(
-                run_schedule(
-                    pairs,
-                    plan,
-                    self.network,
-                    backend,
-                    self.device,
-                    options,
-                    padding_for,
-                    motion_states,
-                    on_motion_states,
-                    refine_from,
-                ),
-                start=1,
-            ):
+            for done, (index, disparity) in enumerate(outputs, start=1):
                 yield index, disparity
                 report(done)
         finally:
@@ -337,6 +338,7 @@ class StereoVideoModel:
         precision: str = "fp32",
         allow_tf32: bool = False,
         progress: bool | ProgressCallback | None = None,
+        lookahead: int | None = None,
     ) -> DisparityResult:
         """Disparity of every frame of a stereo video, ``result.disparity`` ``[T, H, W]``.
 
@@ -351,8 +353,10 @@ class StereoVideoModel:
           windows share (``"stream"`` only; default ``max(1, window // 5)``).
         * ``carry_state``: start shared frames from the previous window's motion state
           (``"stream"`` only; default off, as the checkpoints were trained: docs/streaming.md).
-        * ``schedule``: ``"stream"`` (overlapping windows, shared work; the default) or
-          ``"official"`` (the authors' windowing exactly, ``window`` being their ``kernel_size``).
+        * ``schedule``: ``"stream"`` (overlapping windows, shared work; the default),
+          ``"official"`` (the authors' windowing exactly, ``window`` being their ``kernel_size``) or
+          ``"online"`` (a window ending at every frame, as :meth:`online` runs it).
+        * ``lookahead``: ``"online"`` only: frames a frame waits for (default 0, causal).
         * ``flow``: a backend name or instance for this call (default: the model's).
         * ``precision``: ``"fp32"`` (the exact function, default), ``"bf16"`` (CPU and CUDA; 2.1x
           the frames/s of fp32 measured on an AMD EPYC with AVX-512 BF16 and no AMX, a gain that
@@ -365,7 +369,7 @@ class StereoVideoModel:
         * ``progress``: ``True`` for a tqdm bar, or a callable ``(frames_done, total_or_None)``.
         """
         plan, options, backend = self._settings(
-            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32
+            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead
         )
         start = time.perf_counter()
         frames = [disparity for _, disparity in self._stream(left, right, plan, options, backend, progress)]
@@ -380,8 +384,34 @@ class StereoVideoModel:
             "precision": options.precision,
             "allow_tf32": options.allow_tf32,
             "device": str(self.device),
-        }
+        } | ({"lookahead": plan.lookahead} if plan.name == "online" else {})
         return DisparityResult(torch.stack(frames), settings, elapsed)
+
+    def online(
+        self,
+        *,
+        lookahead: int | None = None,
+        window: int | None = None,
+        iters: int | None = None,
+        carry_state: bool | None = None,
+        flow: str | FlowBackend | None = None,
+        precision: str = "fp32",
+        allow_tf32: bool = False,
+    ) -> OnlineStream:
+        """A live stream: ``push(left, right)`` one pair at a time, each returning the
+        ``(index, disparity)`` that became final with it; ``close()`` returns the rest.
+
+        Frame ``t``'s disparity comes back from the push of frame ``t + lookahead`` (``0``, the
+        default: from its own push, the causal case); a push costs one encoder pass, one flow
+        pair and the refinement of the window of ``window`` frames ending at the new frame
+        (docs/streaming.md). The other settings are :meth:`predict`'s; those left ``None`` take
+        the checkpoint's recommendation where it applies to this schedule (``iters``,
+        ``window``), else the defaults. Settings are checked here, frames as they are pushed.
+        """
+        plan, options, backend = self._settings(
+            iters, window, None, carry_state, "online", flow, precision, allow_tf32, lookahead
+        )
+        return OnlineStream(plan, self.network, backend, self.device, options)
 
     def _settings(
         self,
@@ -393,17 +423,19 @@ class StereoVideoModel:
         flow: str | FlowBackend | None,
         precision: str,
         allow_tf32: bool = False,
+        lookahead: int | None = None,
     ) -> tuple[Schedule, WindowOptions, FlowBackend]:
         """Fill in the settings not given, then validate every one before any work.
 
         One clear error for the first bad one."""
         chosen = resolve_settings(
-            self.recommended, iters=iters, window=window, overlap=overlap, carry_state=carry_state, schedule=schedule
+            self.recommended, iters=iters, window=window, overlap=overlap, carry_state=carry_state, schedule=schedule,
+            lookahead=lookahead,
         )
         iters, plan, carry_state = check_settings(**chosen)
         check_precision(precision, self.device)
         options = WindowOptions(
-            iters, share_between_windows=plan.name == "stream", carry_state=carry_state, precision=precision,
+            iters, share_between_windows=plan.name != "official", carry_state=carry_state, precision=precision,
             allow_tf32=bool(allow_tf32),
         )
         backend = self.flow if flow is None else self._flow_backend(flow)

@@ -20,6 +20,12 @@ order). Build one with :func:`make_schedule`.
     ``kernel_size``; see the class for the rules. It has no overlap setting and needs an even
     kernel of at least 2.
 
+``"online"`` (:class:`OnlineSchedule`)
+    Live use: a window ends at every frame (the newest), and frame ``t`` is final once frame
+    ``t + lookahead`` has arrived; see the class for which window gives each frame its output.
+    The push engine (:mod:`bidastereo.online`) emits a frame right after the window that owns it
+    has run, not one window later as the loop below does.
+
 Online contract
     Frames may come lazily from an unbounded iterable, so every decision is made online. The
     engine runs::
@@ -47,7 +53,9 @@ Latency
     * ``"stream"``: ``2 * window - overlap - 1`` (``window + step - 1``), reached by frame 0;
       a frame after the first window needs at most ``ceil((3 * step + window - 3) / 2)``
       (35 and 33 for ``window=20, overlap=4``);
-    * ``"official"``: ``3 * kernel // 2 - 1``, reached by frame 0.
+    * ``"official"``: ``3 * kernel // 2 - 1``, reached by frame 0;
+    * ``"online"``: ``min(lookahead, window - 1)`` with its push engine, which emits a frame as
+      soon as its own window has run (this loop would add one frame).
 """
 
 from __future__ import annotations
@@ -296,17 +304,110 @@ class OfficialSchedule(Schedule):
         return range(first, max(first, stop))
 
 
-_SCHEDULES: tuple[str, ...] = (StreamSchedule.name, OfficialSchedule.name)
+@dataclass(frozen=True)
+class OnlineSchedule(Schedule):
+    """A window ending at every frame, for live use: frame ``t`` is final once ``t + lookahead`` arrived.
+
+    Window ``k`` ends at frame ``n = k + first_end`` and covers ``[max(0, n - window + 1), n]``
+    (shorter at the start of the video); ``first_end = min(lookahead, window - 1)``, since no frame
+    takes its output from a window ending earlier. Frame ``t``'s output comes from the window in
+    which it is farthest from an edge among those ending by ``t + lookahead``, ties going to the
+    longer window, then to the earlier one: the window ending at
+
+        ``end(t) = t + min(lookahead, max(centre, window - 1 - t))``, ``centre = (window - 1) // 2``,
+
+    or at the last frame if the video ends first (the last window owns every frame left). So with
+    ``lookahead=0`` a frame is the last of its window, where its next neighbour is missing and
+    the network aligns it with itself (:func:`bidastereo.network.alignment.align_neighbours`,
+    the authors' rule at any window's end); a larger lookahead moves it inwards, at most to the
+    centre. ``end`` never decreases, so every window owns a run of consecutive frames, and it
+    is ``t + lookahead`` for ``lookahead <= centre`` once ``t >= window - 1 - centre``.
+
+    With ``lookahead >= window - 1`` the windows and owners are those of ``"stream"`` with
+    ``overlap = window - 1`` (both take the most central window; tested).
+    """
+
+    name: ClassVar[str] = "online"
+    window_size: int
+    lookahead: int
+
+    def __post_init__(self) -> None:
+        window_size = _integer(self.window_size, "window")
+        if window_size < 1:
+            raise InputError(f"window must be an integer >= 1, got {window_size}")
+        lookahead = _integer(self.lookahead, "lookahead")
+        if lookahead < 0:
+            raise InputError(f"lookahead must be an integer >= 0 (frames a frame waits for; 0: causal), got {lookahead}")
+        object.__setattr__(self, "window_size", window_size)
+        object.__setattr__(self, "lookahead", lookahead)
+
+    @property
+    def centre(self) -> int:
+        """The position of a full window's centre (the earlier of two)."""
+        return (self.window_size - 1) // 2
+
+    @property
+    def first_end(self) -> int:
+        """The frame that the first window ends at (on a video that long)."""
+        return min(self.lookahead, self.window_size - 1)
+
+    @property
+    def latency(self) -> int:
+        """``min(lookahead, window - 1)``: frame 0 waits for the first window."""
+        return self.first_end
+
+    def end(self, frame: int) -> int:
+        """The last frame of the window that owns ``frame``'s output, on a video long enough."""
+        return frame + min(self.lookahead, max(self.centre, self.window_size - 1 - frame))
+
+    def frames_required(self, index: int) -> int:
+        """The frames up to the window's end."""
+        return index + self.first_end + 1
+
+    def window(self, index: int, total: int | None) -> Window | None:
+        """The window ending at ``index + first_end``; on a shorter video, window 0 ends at its last frame."""
+        end = index + self.first_end
+        if total is not None and end >= total:
+            if index > 0 or total == 0:
+                return None
+            end = total - 1
+        return Window(index, tuple(range(max(0, end - self.window_size + 1), end + 1)))
+
+    def emitted(self, window: Window, next_window: Window | None, total: int | None) -> range:
+        """The frames whose ``end`` is this window's last frame; the last window takes the rest."""
+        last = window.frames[-1]
+        first = window.start if window.index == 0 else self._first_owned_by(last)
+        stop = window.stop if next_window is None else self._first_owned_by(last + 1)
+        return range(first - window.start, stop - window.start)
+
+    def _first_owned_by(self, last: int) -> int:
+        """The first frame whose ``end`` is at least ``last`` (at most ``latency`` frames before it)."""
+        return next(frame for frame in range(max(0, last - self.latency), last + 1) if self.end(frame) >= last)
 
 
-def make_schedule(name: str, window: SupportsIndex, overlap: SupportsIndex | None = None) -> Schedule:
-    """The schedule ``name`` (``"stream"`` or ``"official"``) with windows of ``window`` frames.
+_SCHEDULES: tuple[str, ...] = (StreamSchedule.name, OfficialSchedule.name, OnlineSchedule.name)
+
+
+def make_schedule(
+    name: str, window: SupportsIndex, overlap: SupportsIndex | None = None, lookahead: SupportsIndex | None = None
+) -> Schedule:
+    """The schedule ``name`` (``"stream"``, ``"official"`` or ``"online"``) with windows of ``window`` frames.
 
     ``"stream"`` needs ``window >= 1`` and ``0 <= overlap < window``; ``overlap=None`` means
     ``max(1, window // 5)`` for ``window > 1``, else 0. ``"official"`` needs an even
-    ``window >= 2`` (the authors' ``kernel_size``) and ``overlap=None``. Raises
-    :class:`InputError` naming the bad value and what is allowed.
+    ``window >= 2`` (the authors' ``kernel_size``) and ``overlap=None``. ``"online"`` needs
+    ``window >= 1``, ``overlap=None`` and ``lookahead >= 0`` (``None``: 0); ``lookahead`` belongs to
+    ``"online"`` only. Raises :class:`InputError` naming the bad value and what is allowed.
     """
+    if name == OnlineSchedule.name:
+        if overlap is not None:
+            raise InputError(
+                f"the 'online' schedule has no overlap setting (a window ends at every frame), got "
+                f"overlap={overlap!r}; leave it None"
+            )
+        return OnlineSchedule(_integer(window, "window"), 0 if lookahead is None else _integer(lookahead, "lookahead"))
+    if lookahead is not None and name in _SCHEDULES:
+        raise InputError(f"lookahead applies to the 'online' schedule only, got lookahead={lookahead!r} with {name!r}")
     if name == StreamSchedule.name:
         window_size = _integer(window, "window")
         if overlap is None:

@@ -19,6 +19,10 @@ DEFAULT_SETTINGS: Mapping[str, object] = {
     "iters": 20, "window": 20, "overlap": None, "carry_state": False, "schedule": "stream",
 }
 
+#: The ``"online"`` schedule's lookahead when a call gives none: 0, causal, each frame's output
+#: from the push that brought it (docs/streaming.md measures what larger ones are worth).
+DEFAULT_LOOKAHEAD = 0
+
 
 def resolve_settings(
     recommended: Mapping[str, object],
@@ -28,6 +32,7 @@ def resolve_settings(
     overlap: int | None = None,
     carry_state: bool | None = None,
     schedule: str | None = None,
+    lookahead: int | None = None,
 ) -> dict[str, object]:
     """The settings a call uses: each one given (not None), else recommended, else the default.
 
@@ -35,7 +40,9 @@ def resolve_settings(
     caller's own ``window`` or ``schedule`` never meets an error about a value they did not give:
     the recommended ``overlap`` only with ``"stream"`` and when it is smaller than the window;
     ``carry_state=True`` only with ``"stream"``; the recommended ``window`` with ``"official"``
-    only when it is even (the authors' ``kernel_size``). Values are not validated here.
+    only when it is even (the authors' ``kernel_size``). ``lookahead`` is in the result only
+    when given or with ``"online"`` (default :data:`DEFAULT_LOOKAHEAD`; checkpoints recommend
+    none). Values are not validated here.
     """
 
     def chosen(name: str, given: object) -> object:
@@ -59,22 +66,26 @@ def resolve_settings(
             overlap = suggested
     if carry_state is None and stream:
         carry_state = recommended.get("carry_state")
-    return {
+    settings = {
         "iters": chosen("iters", iters), "window": window, "overlap": overlap,
         "carry_state": False if carry_state is None else carry_state,
         "schedule": schedule,
     }
+    if lookahead is not None or schedule == "online":
+        settings["lookahead"] = DEFAULT_LOOKAHEAD if lookahead is None else lookahead
+    return settings
 
 
 def check_settings(
-    *, iters: object, window: object, overlap: object, carry_state: object, schedule: object
+    *, iters: object, window: object, overlap: object, carry_state: object, schedule: object,
+    lookahead: object = None,
 ) -> tuple[int, Schedule, bool]:
     """Check inference settings together; return ``(iters, schedule, carry_state)``.
 
     One :class:`InputError` for the first bad value: ``iters`` an even integer >= 2,
-    ``carry_state`` True, False or None (off), ``schedule``/``window``/``overlap`` as
-    :func:`~bidastereo.schedule.make_schedule` takes them, and ``carry_state=True`` only with
-    ``"stream"``. Calls and checkpoints' recommendations are checked by this one function.
+    ``carry_state`` True, False or None (off), ``schedule``/``window``/``overlap``/``lookahead``
+    as :func:`~bidastereo.schedule.make_schedule` takes them, and ``carry_state=True`` only with
+    ``"stream"`` or ``"online"``. Calls and checkpoints' recommendations are checked by this one function.
     """
     given = iters
     try:
@@ -85,7 +96,9 @@ def check_settings(
         raise InputError(f"iters must be an even integer >= 2, got {given!r} (half of them run at 1/16 and 1/8)")
     if carry_state is not None and not isinstance(carry_state, bool):
         raise InputError(f"carry_state must be True, False or None, got {carry_state!r}")
-    plan = make_schedule(schedule, window, overlap)
-    if carry_state and plan.name != "stream":
-        raise InputError("carry_state=True needs schedule='stream': the official schedule's windows are independent")
+    plan = make_schedule(schedule, window, overlap, lookahead)
+    if carry_state and plan.name == "official":
+        raise InputError(
+            "carry_state=True needs schedule='stream' or 'online': the official schedule's windows are independent"
+        )
     return iters, plan, bool(carry_state)

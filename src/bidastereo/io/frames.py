@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..calibration import StereoCalibration, read_calibration
 from ..errors import InputError, ReadError, ShapeError
 from .atomic import PathLike
 from .images import FrameSize, bgr_to_rgb, check_frame_size, read_rgb_image, resize_frame
@@ -289,14 +290,46 @@ class SideBySideVideo(StereoReader):
 
 
 def open_stereo(
-    left: PathLike, right: PathLike | None = None, *, resize: FrameSize | None = None
+    left: PathLike,
+    right: PathLike | None = None,
+    *,
+    resize: FrameSize | None = None,
+    calibration: StereoCalibration | PathLike | tuple[PathLike, PathLike] | None = None,
+    alpha: float = 0.0,
 ) -> StereoReader:
     """Open a stereo input, choosing the reader from what the paths are.
 
     * two folders: :class:`StereoFrameFolders`;
     * two files: :class:`StereoVideoFiles`;
     * one file (``right`` omitted): :class:`SideBySideVideo`.
+
+    With ``calibration`` (a :class:`~bidastereo.calibration.StereoCalibration`, or the file or
+    pair of files :func:`~bidastereo.calibration.read_calibration` reads), the reader is wrapped in
+    a :class:`~bidastereo.rectification.RectifiedStereo` that yields rectified pairs, with the
+    maps computed once for OpenCV's free scaling ``alpha``; ``resize`` cannot be combined with it
+    (a calibration is for the frames' own resolution).
     """
+    reader = _open_reader(left, right, resize)
+    if calibration is None:
+        return reader
+    from ..rectification import Rectification, RectifiedStereo  # which reads this module's readers
+
+    if resize is not None:
+        raise InputError("resize cannot be combined with a calibration, which is for the frames' own resolution")
+    if not isinstance(calibration, StereoCalibration):
+        calibration = read_calibration(*calibration) if isinstance(calibration, tuple) else read_calibration(calibration)
+    size = calibration.image_size
+    if size is None:
+        with closing(iter(reader)) as pairs:
+            first = next(pairs, None)
+        if first is None:
+            raise InputError("the stereo input has no frames")
+        size = first[0].shape[:2]
+    return RectifiedStereo(reader, Rectification.from_calibration(calibration, size, alpha=alpha))
+
+
+def _open_reader(left: PathLike, right: PathLike | None, resize: FrameSize | None) -> StereoReader:
+    """The reader of :func:`open_stereo`, without rectification."""
     left_path = Path(left)
     if not left_path.exists():
         raise ReadError(f"stereo input '{left_path}' does not exist")

@@ -8,8 +8,12 @@ has no AVX-512 BF16 or AMX (:func:`~bidastereo.precision.emulates_bf16`), oneDNN
 and runs about 2.7x slower than its float32 kernels, so these layers take the float32 route,
 and for 3D kernels the fastest float32 formulation: PyTorch sends the ConvGRU's temporal and
 narrow 1x1x5 convolutions and the 3x3x3 heads to its slow im2col path, while the same sums written as 2D
-convolutions run on oneDNN. Everywhere else (fp32, CPUs with bf16 arithmetic, GPUs) they are
-``nn.Conv2d`` and ``nn.Conv3d`` unchanged, so fp32 keeps the authors' summation order.
+convolutions run on oneDNN.
+
+float32 on a CPU takes the 2D formulation too, for the kernels where it measured faster
+(:func:`faster_as_2d`; benchmarks/README.md): the result is the same sums in another order, so
+equal to ``nn.Conv3d``'s to float32 rounding. Elsewhere (CPUs with bf16 arithmetic, GPUs) the
+layers are ``nn.Conv2d`` and ``nn.Conv3d`` unchanged.
 """
 
 from __future__ import annotations
@@ -37,16 +41,36 @@ class Conv2d(nn.Conv2d):
 
 
 class Conv3d(nn.Conv3d):
-    """``nn.Conv3d``; under CPU bf16 autocast without bf16 arithmetic, :func:`conv3d_as_2d` on rounded operands."""
+    """``nn.Conv3d``; :func:`conv3d_as_2d` where that is faster on a CPU: in float32 for the kernels of
+    :func:`faster_as_2d`, and under bf16 autocast without bf16 arithmetic on rounded operands."""
 
     def _conv_forward(self, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-        if not emulates_bf16(input):
-            return super()._conv_forward(input, weight, bias)
-        x, w, b = _rounded(input, weight, bias)
-        with torch.autocast("cpu", enabled=False):
-            if self.padding_mode != "zeros" or self.groups != 1 or set(self.stride + self.dilation) != {1} or input.dim() != 5:
-                return super()._conv_forward(x, w, b).to(torch.bfloat16)
-            return conv3d_as_2d(x, w, b, self.padding).to(torch.bfloat16)
+        plain = self.padding_mode != "zeros" or self.groups != 1 or set(self.stride + self.dilation) != {1} or input.dim() != 5
+        if emulates_bf16(input):
+            x, w, b = _rounded(input, weight, bias)
+            with torch.autocast("cpu", enabled=False):
+                if plain:
+                    return super()._conv_forward(x, w, b).to(torch.bfloat16)
+                return conv3d_as_2d(x, w, b, self.padding).to(torch.bfloat16)
+        if not plain and _float32_on_cpu(input) and faster_as_2d(self.kernel_size):
+            return conv3d_as_2d(input, weight, bias, self.padding)
+        return super()._conv_forward(input, weight, bias)
+
+
+def _float32_on_cpu(x: Tensor) -> bool:
+    """A float32 tensor on the CPU outside reduced-type autocast: the exact fp32 function."""
+    return x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+
+
+def faster_as_2d(kernel: tuple[int, int, int]) -> bool:
+    """Whether :func:`conv3d_as_2d` beats PyTorch's float32 CPU ``conv3d`` for a ``kt x kh x kw`` kernel.
+
+    Measured (benchmarks/README.md): temporal kernels (``kt > 1``: PyTorch's im2col path) and
+    ``1 x kh x kw`` spatial ones gain 1.2-9x, the wide ``1x1x15`` gate 1.8x; ``1x1xk`` kernels up
+    to 7 wide and the vertical ``1xkx1`` ones are as fast or faster as ``conv3d``.
+    """
+    kt, kh, kw = kernel
+    return kt > 1 or (kh > 1 and kw > 1) or (kh == 1 and kw > 7)
 
 
 def conv3d_as_2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int, int]) -> Tensor:
