@@ -15,7 +15,9 @@ each at its recommended settings (or the best of a settings sweep, ``--sweep-cli
    the left-right photometric error and the flow-consistency (flicker) score over the pixels
    where SGBM gives a value.
 
-On the sets with ground truth: EPE, bad-1px, TEPE and temporal bad-1px over every pixel, with
+On the sets with ground truth: EPE, the EPE near depth edges (``edge_epe``: within 2 px of a
+ground-truth disparity jump of more than 1 px, :func:`bidastereo.metrics.edge_band`), bad-1px,
+TEPE and temporal bad-1px over every pixel, with
 TEPE also split into the frame pairs that straddle a window boundary of the model's schedule
 and the pairs inside a window. SGBM is tuned per set (its block size, by the lowest dense EPE,
 or photometric error on real frames, of the candidates; its disparity range from the set's
@@ -54,7 +56,7 @@ import torch
 
 from bidastereo import StereoVideoModel
 from bidastereo.machine import describe_machine
-from bidastereo.metrics import flow_consistency_from_frames, photometric_error, sequence_metrics
+from bidastereo.metrics import edge_band_epe, flow_consistency_from_frames, photometric_error, sequence_metrics
 from bidastereo.raycast import RaycastOptions, generate_scene_clip
 from bidastereo.schedule import make_schedule, plan
 from bidastereo.synthetic import QUICK_START, SceneOptions, generate_clip
@@ -102,8 +104,10 @@ def tuned_sgbm(clips: list, num_disparities: int) -> tuple[int, list[np.ndarray]
 
 # ----------------------------------------------------------------------------- scores
 def scores(prediction: np.ndarray, truth: np.ndarray, valid: np.ndarray | None = None) -> dict[str, float]:
+    """The SUMMARY metrics, and ``edge_epe``: the EPE within 2 px of the ground truth's depth edges."""
     metrics = sequence_metrics(torch.from_numpy(prediction), torch.from_numpy(truth), None if valid is None else torch.from_numpy(valid), strict=True)
-    return {short: metrics[key] for short, key in SUMMARY.items()}
+    edges = edge_band_epe(prediction, truth, valid)
+    return {**{short: metrics[key] for short, key in SUMMARY.items()}, "edge_epe": edges.mean}
 
 
 def boundary_pairs(settings: dict, frames: int) -> np.ndarray:
@@ -225,7 +229,7 @@ def ground_truth_set(name: str, clips: list, models: dict, settings: dict, preci
                  {**mean_scores([scores(d, c.disparity, np.isfinite(o)) for d, o, c in zip(dense, classical, clips)]), "coverage": coverage}))
     first_maps["SGBM"] = classical[0][0]
     print(f"\n{name}: {len(clips)} clips of {clips[0].left.shape[0]} frames at {clips[0].left.shape[1]}x{clips[0].left.shape[2]}")
-    print(table(rows, ["epe", "bad1", "tepe", "tepe_boundary", "tepe_interior", "tbad1", "coverage", "fps"]) + "\n", flush=True)
+    print(table(rows, ["epe", "edge_epe", "bad1", "tepe", "tepe_boundary", "tepe_interior", "tbad1", "coverage", "fps"]) + "\n", flush=True)
     report = {"clips": len(clips), "frames": int(clips[0].left.shape[0]), "size": list(clips[0].left.shape[1:3]),
               "sgbm_block": block, "sgbm_num_disparities": num_disparities, "rows": [{"method": n, **v} for n, v in rows]}
     return report, first_maps

@@ -28,6 +28,14 @@ from safetensors.torch import load_file  # noqa: E402
 
 DEFAULT_REFERENCE_DIR = Path(__file__).resolve().parents[2] / "shared" / "reference"
 
+# Inference asked for bf16 runs fp32 on a CPU without bf16 arithmetic (bidastereo.precision.
+# resolve_precision); the tests of bf16 mean bf16's function, so they ask for it explicitly there
+# (its float32-kernel route), and the tests of that fallback unset the variable.
+from bidastereo.precision import CPU_BF16_ENV, cpu_has_bf16_arithmetic  # noqa: E402
+
+if not cpu_has_bf16_arithmetic():
+    os.environ.setdefault(CPU_BF16_ENV, "float32")
+
 
 @pytest.fixture(autouse=True)
 def _seeded_global_generators():

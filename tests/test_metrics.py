@@ -307,3 +307,54 @@ def test_property_authors_denominator_never_below_strict(
     for name in METRIC_NAMES:
         if not math.isnan(strict[name]):
             assert authors[name] >= strict[name] - 1e-12, name
+
+
+# ----------------------------------------------------------------------------- depth edges
+def test_edge_band_marks_both_sides_of_a_jump_out_to_the_radius():
+    from bidastereo.metrics import edge_band
+
+    disparity = torch.full((2, 6, 12), 10.0)
+    disparity[:, :, 6:] = 20.0  # a vertical depth edge between columns 5 and 6
+    for radius in (0, 1, 2):
+        band = edge_band(disparity, radius=radius)
+        assert band.dtype == torch.bool and band.shape == disparity.shape
+        expected = torch.zeros(12, dtype=torch.bool)
+        expected[5 - radius : 7 + radius] = True
+        assert torch.equal(band, expected.expand(2, 6, 12)), radius
+    assert not edge_band(torch.full((5, 7), 3.0)).any()  # no edge, no band
+    assert not edge_band(disparity, jump=10.0).any()  # a jump of exactly 10 px is not above 10
+    slope = torch.arange(12.0).expand(6, 12) * 0.9  # a slanted plane: steps of 0.9 px are no edges
+    assert not edge_band(slope).any()
+
+
+def test_edge_band_epe_counts_the_band_only():
+    from bidastereo.metrics import edge_band_epe
+
+    truth = np.full((1, 8, 16), 5.0)
+    truth[:, 4:, :] = 30.0  # a horizontal edge between rows 3 and 4
+    prediction = truth.copy()
+    assert edge_band_epe(prediction, truth).mean == 0.0
+    prediction[:, 0, :] += 7.0  # row 0 is outside the band (rows 3 and 4, grown by 2: rows 1..6)
+    assert edge_band_epe(prediction, truth).mean == 0.0
+    prediction[:, 3, :] += 4.0  # one of the band's six rows off by 4 px
+    score = edge_band_epe(prediction, truth)
+    assert score.pixels_used == 6 * 16 and score.mean == pytest.approx(4 / 6)
+    valid = np.ones_like(truth, dtype=bool)
+    valid[:, 3, :] = False
+    assert edge_band_epe(prediction, truth, valid).mean == 0.0
+    assert np.isnan(edge_band_epe(truth, np.full_like(truth, 2.0)).mean)  # no edge at all: NaN, 0 pixels
+
+
+def test_edge_band_errors_name_the_problem():
+    from bidastereo.metrics import edge_band, edge_band_epe
+
+    with pytest.raises(ShapeError, match="disparity must be"):
+        edge_band(torch.zeros(2, 2, 3, 4))
+    with pytest.raises(InputError, match="jump > 0"):
+        edge_band(torch.zeros(3, 4), jump=0)
+    with pytest.raises(InputError, match="not finite|non-finite|NaN"):
+        edge_band(torch.tensor([[1.0, float("nan")]]))
+    with pytest.raises(ShapeError, match="prediction has shape"):
+        edge_band_epe(np.zeros((1, 4, 4)), np.zeros((1, 4, 5)))
+    with pytest.raises(ShapeError, match="valid has shape"):
+        edge_band_epe(np.zeros((1, 4, 4)), np.zeros((1, 4, 4)), np.ones((1, 4, 5), bool))

@@ -20,7 +20,8 @@ from bidastereo import InputError, RAFTFlow, cli
 from bidastereo.network import RAFT
 from bidastereo.network.raft import CorrelationPyramid
 from bidastereo.ops import banded_correlation, bilinear_sample, convex_upsample, local_correlation
-from bidastereo.precision import PRECISIONS, arithmetic, autocast, check_precision
+import bidastereo.precision as precision_module
+from bidastereo.precision import CPU_BF16_ENV, PRECISIONS, arithmetic, autocast, check_precision, resolve_precision
 from model_helpers import random_clip, tiny_config, tiny_model
 
 CPU = torch.device("cpu")
@@ -35,6 +36,41 @@ def test_precisions_and_the_devices_that_run_them():
         check_precision("fp16", CPU)
     with pytest.raises(InputError, match="precision must be one of fp32, bf16, fp16, got 'half'"):
         check_precision("half", CPU)
+
+
+def test_auto_picks_bf16_only_where_the_device_has_bf16_arithmetic(monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setattr(precision_module, "cpu_has_bf16_arithmetic", lambda: True)
+    assert resolve_precision("auto", CPU) == "bf16"
+    monkeypatch.setattr(precision_module, "cpu_has_bf16_arithmetic", lambda: False)
+    assert resolve_precision("auto", CPU) == "fp32"
+    assert resolve_precision("auto", torch.device("meta")) == "fp32"
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (7, 5))
+    assert resolve_precision("auto", torch.device("cuda")) == "fp32"
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (8, 0))
+    assert resolve_precision("auto", torch.device("cuda")) == "bf16"
+    assert resolve_precision("fp16", torch.device("cuda")) == "fp16"  # anything else as it is
+    assert resolve_precision("half", CPU) == "half"  # for check_precision to refuse
+
+
+def test_bf16_runs_fp32_on_a_cpu_without_bf16_arithmetic_and_says_so_once(monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setattr(precision_module, "cpu_has_bf16_arithmetic", lambda: False)
+    monkeypatch.delenv(CPU_BF16_ENV, raising=False)
+    precision_module._warn_bf16_runs_fp32.cache_clear()
+    model = tiny_model()
+    left, right = random_clip(frames=3, height=40, width=52)
+    exact = model.predict(left, right, iters=2, window=3, flow="dis")
+    with pytest.warns(RuntimeWarning, match="precision 'bf16' runs as 'fp32' on this CPU"):
+        asked = model.predict(left, right, iters=2, window=3, flow="dis", precision="bf16")
+    assert asked.settings["precision"] == "fp32"
+    assert torch.equal(asked.disparity, exact.disparity)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once: a second call is silent
+        model.predict(left, right, iters=2, window=3, flow="dis", precision="bf16")
+    for mode in ("float32", "native"):  # bf16's function, asked for
+        monkeypatch.setenv(CPU_BF16_ENV, mode)
+        assert resolve_precision("bf16", CPU) == "bf16"
 
 
 def test_a_precision_the_device_cannot_run_fails_before_any_frame_is_read():

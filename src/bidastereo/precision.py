@@ -9,15 +9,19 @@ On CUDA, :func:`arithmetic` also sets the math libraries' own shortcuts for the 
 computation: no TF32 in fp32 (cuDNN uses it for convolutions by default), and float32
 reductions in cuBLAS's fp16/bf16 matrix products (docs/gpu.md).
 
-On a CPU without bf16 arithmetic (no AVX-512 BF16, no AMX) oneDNN emulates bf16 convolutions
-slowly; there :func:`emulates_bf16` is true and the network's convolutions compute the same bf16
-function through float32 kernels (:mod:`bidastereo.network.convolution`).
+On a CPU without bf16 arithmetic (no AVX-512 BF16, no AMX) bf16 cannot beat fp32: oneDNN
+emulates bf16 convolutions slowly, and the same bf16 function through float32 kernels
+(:mod:`bidastereo.network.convolution`, where :func:`emulates_bf16` is true) does fp32's work plus
+the rounding. So inference asked for bf16 there runs fp32 and says so once
+(:func:`resolve_precision`), unless ``BIDASTEREO_CPU_BF16`` asks for bf16's function anyway.
+``"auto"`` picks bf16 where the device has bf16 arithmetic, else fp32.
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import warnings
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, ExitStack, contextmanager, nullcontext
 
@@ -26,12 +30,15 @@ import torch
 from .errors import InputError
 
 PRECISIONS = ("fp32", "bf16", "fp16")
+#: What inference accepts: a precision, or ``"auto"`` (:func:`resolve_precision`).
+INFERENCE_PRECISIONS = (*PRECISIONS, "auto")
 
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
-#: Environment variable choosing how bf16 convolutions run on a CPU: ``auto`` (the default:
-#: float32 kernels where the CPU has no bf16 arithmetic), ``native`` (oneDNN's bf16 kernels
-#: always) or ``float32`` (float32 kernels always).
+#: Environment variable choosing how bf16 runs on a CPU: ``auto`` (the default: inference runs
+#: fp32 instead where the CPU has no bf16 arithmetic, and training's bf16 convolutions take float32
+#: kernels there), ``native`` (bf16, oneDNN's bf16 kernels always) or ``float32`` (bf16's function,
+#: float32 kernels always).
 CPU_BF16_ENV = "BIDASTEREO_CPU_BF16"
 CPU_BF16_MODES = ("auto", "native", "float32")
 
@@ -59,6 +66,45 @@ def check_precision(precision: str, device: torch.device) -> torch.dtype:
     if precision == "bf16" and device.type == "mps":
         raise InputError("precision 'bf16' is not supported on MPS; use 'fp16' or 'fp32'")
     return _DTYPES[precision]
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """The precision inference runs at when asked for ``precision`` on ``device``.
+
+    ``"auto"``: ``"bf16"`` on a CPU with bf16 arithmetic and on a CUDA GPU of compute capability
+    8.0 or more, else ``"fp32"`` (fp16 is never chosen: its range can overflow). ``"bf16"`` on a
+    CPU without bf16 arithmetic: ``"fp32"``, with a warning the first time, since bf16 is slower
+    there (docs/precision.md); ``BIDASTEREO_CPU_BF16=native`` or ``float32`` keeps bf16. Any other
+    value is returned as it is (:func:`check_precision` judges it).
+    """
+    if precision == "auto":
+        if device.type == "cpu":
+            return "bf16" if cpu_has_bf16_arithmetic() else "fp32"
+        if device.type == "cuda":
+            return "bf16" if tuple(torch.cuda.get_device_capability(device)) >= BF16_CAPABILITY else "fp32"
+        return "fp32"
+    if precision == "bf16" and device.type == "cpu" and _cpu_bf16_mode() == "auto" and not cpu_has_bf16_arithmetic():
+        _warn_bf16_runs_fp32()
+        return "fp32"
+    return precision
+
+
+@functools.cache
+def _warn_bf16_runs_fp32() -> None:
+    warnings.warn(
+        "precision 'bf16' runs as 'fp32' on this CPU: it has no bf16 arithmetic (AVX-512 BF16 or AMX), "
+        f"where bf16 is slower than fp32 (docs/precision.md); set {CPU_BF16_ENV}=float32 to compute bf16's "
+        "function anyway",
+        RuntimeWarning,
+        stacklevel=4,
+    )
+
+
+def _cpu_bf16_mode() -> str:
+    mode = os.environ.get(CPU_BF16_ENV, "auto")
+    if mode not in CPU_BF16_MODES:
+        raise InputError(f"{CPU_BF16_ENV} must be one of {', '.join(CPU_BF16_MODES)}, got {mode!r}")
+    return mode
 
 
 def autocast(precision: str, device: torch.device) -> AbstractContextManager[object]:
@@ -130,7 +176,5 @@ def emulates_bf16(x: torch.Tensor) -> bool:
     """
     if x.device.type != "cpu" or not torch.is_autocast_enabled("cpu") or torch.get_autocast_dtype("cpu") != torch.bfloat16:
         return False
-    mode = os.environ.get(CPU_BF16_ENV, "auto")
-    if mode not in CPU_BF16_MODES:
-        raise InputError(f"{CPU_BF16_ENV} must be one of {', '.join(CPU_BF16_MODES)}, got {mode!r}")
+    mode = _cpu_bf16_mode()
     return mode == "float32" or (mode == "auto" and not cpu_has_bf16_arithmetic())

@@ -201,7 +201,7 @@ COMPACT_GENERAL_STREAM_3_RECIPE = replace(
 #: CPUs it was trained on have no bf16 arithmetic).
 #: ``bidastereo train runs/fast --recipe fast`` (docs/training.md).
 FAST_RECIPE = Recipe(
-    config="fast", steps=500, batch_size=2, frames=5, height=192, width=256, iters=8, learning_rate=4e-4,
+    config="fast", steps=360, batch_size=2, frames=5, height=192, width=256, iters=8, learning_rate=4e-4,
     warmup=0.05, precision="fp32", seed=900_000, checkpoint_every=25, validate_every=100, edge_weight=1.0,
     scene={**COMPACT_GENERAL_RECIPE.scene, "disparity_range": (1.0, 96.0), "curved": 0.2},
     augment=COMPACT_GENERAL_RECIPE.augment,

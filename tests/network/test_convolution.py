@@ -2,7 +2,7 @@
 
 The float32 route must be bf16's function up to the order of float32 sums, must be taken only
 where it is asked for (CPU bf16 autocast, by default on a CPU without bf16 arithmetic), and must
-leave fp32 exactly ``nn.Conv2d`` / ``nn.Conv3d``.
+leave fp32 ``nn.Conv2d`` exactly and ``nn.Conv3d`` to float32 rounding (its 2D formulation).
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from hypothesis import given, settings
 from model_helpers import random_clip, tiny_model
 
 from bidastereo import InputError
-from bidastereo.network.convolution import Conv2d, Conv3d, conv3d_as_2d
+from bidastereo.network import convolution
+from bidastereo.network.convolution import Conv2d, Conv3d, conv3d_as_2d, faster_as_2d
 from bidastereo.network.update import DisparityHead3D, SeparableConvGRU3D
 from bidastereo.precision import CPU_BF16_ENV, cpu_has_bf16_arithmetic, emulates_bf16
 
@@ -86,14 +87,27 @@ def test_float32_kernels_compute_bf16s_2d_convolution_and_its_gradient(monkeypat
     torch.testing.assert_close(grads["float32"], grads["native"], atol=0.05, rtol=0.02)  # trains alike
 
 
-def test_fp32_convolutions_are_the_plain_ones(monkeypatch: pytest.MonkeyPatch):
-    """Outside autocast the layers are nn.Conv2d / nn.Conv3d bit for bit, whatever the setting."""
+def test_fp32_convolutions_equal_the_plain_ones_to_rounding(monkeypatch: pytest.MonkeyPatch):
+    """Outside autocast, Conv2d is nn.Conv2d bit for bit; Conv3d takes the 2D formulation exactly
+    for the kernels of faster_as_2d (the same sums in another order), whatever the bf16 setting."""
     monkeypatch.setenv(CPU_BF16_ENV, "float32")
     torch.manual_seed(0)
-    conv3, conv2 = Conv3d(16, 8, (5, 1, 1), padding=(2, 0, 0)), Conv2d(16, 8, 3, padding=1)
-    x = torch.randn(1, 16, 5, 12, 14)
-    assert torch.equal(conv3(x), F.conv3d(x, conv3.weight, conv3.bias, padding=(2, 0, 0)))
+    taken = []
+    monkeypatch.setattr(convolution, "conv3d_as_2d", lambda *args: taken.append(True) or conv3d_as_2d(*args))
+    x = torch.randn(1, 16, 5, 12, 18)
+    for kernel, padding in KERNELS + [((1, 3, 3), (0, 1, 1)), ((3, 1, 1), (1, 0, 0)), ((1, 1, 7), (0, 0, 3))]:
+        conv3 = Conv3d(16, 8, kernel, padding=padding)
+        taken.clear()
+        result = conv3(x)
+        assert taken == ([True] if faster_as_2d(kernel) else []), kernel
+        torch.testing.assert_close(result, F.conv3d(x, conv3.weight, conv3.bias, padding=padding), atol=1e-5, rtol=1e-5)
+    conv2 = Conv2d(16, 8, 3, padding=1)
     assert torch.equal(conv2(x[:, :, 0]), F.conv2d(x[:, :, 0], conv2.weight, conv2.bias, padding=1))
+
+
+def test_the_2d_formulation_is_chosen_for_the_kernels_it_measured_faster_on():
+    assert faster_as_2d((5, 1, 1)) and faster_as_2d((3, 3, 3)) and faster_as_2d((1, 3, 3)) and faster_as_2d((1, 1, 15))
+    assert not faster_as_2d((1, 5, 1)) and not faster_as_2d((1, 1, 5)) and not faster_as_2d((1, 1, 7))
 
 
 def test_the_float32_route_is_taken_where_asked_for_only(monkeypatch: pytest.MonkeyPatch):
