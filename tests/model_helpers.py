@@ -6,6 +6,7 @@ import torch
 
 from bidastereo import StereoVideoModel
 from bidastereo.config import BiDAStereoConfig, EncoderConfig, RAFTConfig, StereoConfig
+from bidastereo.flow import FlowBackend
 from bidastereo.network import RAFT, BiDAStereoNet
 
 
@@ -36,3 +37,19 @@ def random_clip(frames: int = 3, height: int = 40, width: int = 48, seed: int = 
         torch.randint(0, 256, shape, generator=generator, dtype=torch.uint8),
         torch.randint(0, 256, shape, generator=generator, dtype=torch.uint8),
     )
+
+
+class CountingFlow(FlowBackend):
+    """Wraps a backend and records every pair it is asked for, by frame ids."""
+
+    name = "counting"
+
+    def __init__(self, inner: FlowBackend) -> None:
+        self.inner, self.pairs = inner, []
+
+    def compute(self, frames, pairs, *, frame_ids=None):
+        self.pairs += [(frame_ids[p], frame_ids[p + 1]) for p in pairs]
+        return self.inner.compute(frames, pairs, frame_ids=frame_ids)
+
+    def reset(self):
+        self.inner.reset()

@@ -50,11 +50,12 @@ FOCAL, BASELINE = 50.0, 0.1
 def synthetic_views(
     frames: int = FRAMES, height: int = HEIGHT, width: int = WIDTH
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """A smooth random texture moving right, seen by two cameras 4 px apart: RGB uint8 pairs."""
+    """A smooth random texture moving right, seen by two cameras 4 px apart (disparity +4: the
+    left view's point is 4 px right of the right view's): RGB uint8 pairs."""
     generator = np.random.default_rng(7)
     texture = cv2.GaussianBlur(generator.integers(0, 256, (height, width + 16, 3), dtype=np.uint8), (5, 5), 0)
     return [
-        (texture[:, 8 + t : 8 + t + width].copy(), texture[:, 4 + t : 4 + t + width].copy()) for t in range(frames)
+        (texture[:, 4 + t : 4 + t + width].copy(), texture[:, 8 + t : 8 + t + width].copy()) for t in range(frames)
     ]
 
 

@@ -23,12 +23,14 @@ EXPECTED = {
     "precomputed_flow_backend.py": "a missing pair is reported",
     "testing_your_primitives.py": "test_warp_by_a_constant_flow_moves_the_image: ok",
     "many_videos.py": "out2",
+    "live_camera.py": "(at the end)",
+    "own_rig.py": "on the left image's pixels",
 }
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
 def test_the_example_runs(name: str, tmp_path: Path):
-    arguments = [str(tmp_path / "out")] if name in ("embed_predict.py", "many_videos.py") else []
+    arguments = [str(tmp_path / "out")] if name in ("embed_predict.py", "many_videos.py", "own_rig.py") else []
     environment = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     if name == "many_videos.py":
         environment["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # a local instance must use loopback only

@@ -8,6 +8,7 @@ overlap 1 given (windows every 4 frames, whatever the checkpoint recommends).
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import signal
@@ -129,6 +130,28 @@ def test_a_frame_range_writes_those_frames_equal_to_the_whole_run(
     assert [path.name for path in disparity_files(tmp_path / "part")] == [f"frame_{i:06d}.npy" for i in range(21, 29)]
     for path in disparity_files(tmp_path / "part"):
         assert path.read_bytes() == (tmp_path / "whole" / "disparity" / path.name).read_bytes()
+
+
+def test_an_online_job_records_its_lookahead_and_resumes_from_the_first_frame(
+    clip: Path, compact: StereoVideoModel, tmp_path: Path
+):
+    """Restarted elsewhere, an online run would compute its first flow pair's encodings in
+    another batch than the whole run did: it restarts at frame 0 and rewrites only what is missing."""
+    network = NetworkSettings(window=5, schedule="online", lookahead=1, carry_state=True)
+    job = PredictionJob(
+        clip / "left", clip / "right", tmp_path / "out", "bidastereo-compact", network=network, frames=range(0, 8),
+        threads=1,
+    )
+    run_prediction(job, compact)
+    recorded = json.loads((tmp_path / "out" / "predict.json").read_text())
+    used = (recorded["schedule"], recorded["lookahead"], recorded["carry_state"], recorded["overlap"])
+    assert used == ("online", 1, True, None)
+    assert not (tmp_path / "out" / MOTION_STATE_FOLDER).exists()  # nothing to restart from but frame 0
+    files = {path.name: path.read_bytes() for path in disparity_files(tmp_path / "out")}
+    (tmp_path / "out" / "disparity" / "frame_000005.npy").unlink()
+    report = run_prediction(PredictionJob(**{**job.__dict__, "existing": "resume"}), compact)
+    assert report.start == 0 and report.files_written == 1
+    assert {path.name: path.read_bytes() for path in disparity_files(tmp_path / "out")} == files
 
 
 @pytest.mark.parametrize(

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from bidastereo.errors import InputError
 from bidastereo.schedule import (
     OfficialSchedule,
+    OnlineSchedule,
     Schedule,
     StreamSchedule,
     Window,
@@ -291,6 +292,63 @@ def test_odd_kernels_duplicate_frames_in_the_authors_loop() -> None:
     assert frames[:6] == [0, 1, 2, 3, 3, 4]
 
 
+# --- online -------------------------------------------------------------------------------------
+
+online_schedules = st.builds(
+    lambda window, lookahead: make_schedule("online", window, lookahead=lookahead),
+    st.integers(min_value=1, max_value=30),
+    st.integers(min_value=0, max_value=35),
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(online_schedules, totals)
+def test_online_windows_end_at_every_frame_and_each_frame_takes_the_most_central_one(
+    schedule: OnlineSchedule, total: int
+) -> None:
+    steps = plan(schedule, total)
+    assert _run_online(schedule, total)[0] == steps  # the methods keep the online contract
+    assert _emitted_frames(steps) == list(range(total))
+    for window, positions in steps:
+        last = min(window.index + schedule.first_end, total - 1)
+        assert window.frames == tuple(range(max(0, last - schedule.window_size + 1), last + 1))
+        assert len(positions) > 0
+    owners = _owners(steps)
+    for frame in range(total):
+        # Every window ending by frame + lookahead (or the last frame): the farthest from an edge,
+        # ties to the longer window, then to the earlier one.
+        ends = range(frame, min(frame + schedule.lookahead, total - 1) + 1)
+        windows = [Window(0, tuple(range(max(0, end - schedule.window_size + 1), end + 1))) for end in ends]
+        best = max(windows, key=lambda window: (_distance_to_edge(window, frame), len(window), -window.stop))
+        assert owners[frame].frames == best.frames
+        assert owners[frame].stop - 1 - frame <= schedule.latency
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(min_value=1, max_value=30), st.integers(min_value=0, max_value=5), totals)
+def test_online_with_a_lookahead_of_the_window_is_the_stream_schedule_with_full_overlap(
+    window: int, extra: int, total: int
+) -> None:
+    online = plan(make_schedule("online", window, lookahead=window - 1 + extra), total)
+    assert online == plan(make_schedule("stream", window, window - 1), total)
+
+
+def test_online_by_hand() -> None:
+    # window 4, lookahead 1, T = 6: the window ending at frame 0 serves no frame and is not run.
+    schedule = make_schedule("online", 4, lookahead=1)
+    assert plan(schedule, 6) == [
+        (Window(0, (0, 1)), range(0, 1)),
+        (Window(1, (0, 1, 2)), range(1, 2)),
+        (Window(2, (0, 1, 2, 3)), range(2, 3)),
+        (Window(3, (1, 2, 3, 4)), range(2, 3)),  # frame 3, one before the end: lookahead 1
+        (Window(4, (2, 3, 4, 5)), range(2, 4)),  # the last window takes frame 5 too
+    ]
+    assert (schedule.name, schedule.window_size, schedule.lookahead, schedule.latency) == ("online", 4, 1, 1)
+    assert make_schedule("online", 20) == OnlineSchedule(20, 0)  # causal by default
+    assert make_schedule("online", 20, lookahead=50).latency == 19  # never past the first full window
+    assert make_schedule("online", 20, lookahead=50).end(100) == 109  # later frames: at most to the centre
+
+
 # --- invalid settings ---------------------------------------------------------------------------
 
 
@@ -313,6 +371,12 @@ def test_odd_kernels_duplicate_frames_in_the_authors_loop() -> None:
          r"windowing emits some frames twice"),
         (("official", 0), r"even window .* >= 2, got 0"),
         (("official", 4.0), r"window must be an integer, got 4\.0"),
+        (("online", 0), r"window must be an integer >= 1, got 0"),
+        (("online", 5, 1), r"'online' schedule has no overlap setting .* got overlap=1"),
+        (("online", 5, None, -1), r"lookahead must be an integer >= 0 \(frames a frame waits for; 0: causal\), got -1"),
+        (("online", 5, None, 1.0), r"lookahead must be an integer, got 1\.0"),
+        (("stream", 5, None, 2), r"lookahead applies to the 'online' schedule only, got lookahead=2 with 'stream'"),
+        (("official", 4, None, 0), r"lookahead applies to the 'online' schedule only"),
     ],
 )
 def test_invalid_settings(arguments: tuple[object, ...], message: str) -> None:

@@ -10,7 +10,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from model_helpers import random_clip, tiny_model
+from model_helpers import CountingFlow, random_clip, tiny_model
 
 from bidastereo.config import BiDAStereoConfig
 from bidastereo.errors import BiDAStereoError
@@ -46,22 +46,6 @@ def test_a_window_covering_the_video_equals_a_single_pass(schedule):
     expected = single_pass(model, left, right, iters=4)
     result = model.predict(left, right, iters=4, window=6, schedule=schedule).disparity
     assert torch.equal(result, expected)
-
-
-class CountingFlow(FlowBackend):
-    """Wraps a backend and records every pair it is asked for, by frame ids."""
-
-    name = "counting"
-
-    def __init__(self, inner: FlowBackend) -> None:
-        self.inner, self.pairs = inner, []
-
-    def compute(self, frames, pairs, *, frame_ids=None):
-        self.pairs += [(frame_ids[p], frame_ids[p + 1]) for p in pairs]
-        return self.inner.compute(frames, pairs, frame_ids=frame_ids)
-
-    def reset(self):
-        self.inner.reset()
 
 
 def test_streaming_computes_each_pair_and_each_frame_once():

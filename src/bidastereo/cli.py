@@ -9,6 +9,7 @@
 * ``demo``: the quick-start synthetic clip, predicted with ``bidastereo-compact``, scored and pictured (offline);
 * ``synth``: a procedural stereo clip with exact ground truth;
 * ``train``: train or fine-tune the stereo network in a run folder (resumable).
+* ``rectify``: rectify stereo frames with a calibration file (``docs/calibration.md``).
 
 Every option and input is checked before the model is built, and a bad one ends the command
 with one line ``bidastereo: error: <message>`` on stderr and exit status 2 (no traceback);
@@ -31,7 +32,7 @@ from typing import get_args
 import torch
 
 from . import __version__
-from .errors import BiDAStereoError, InputError
+from .errors import BiDAStereoError, InputError, OutputExistsError
 from .evaluation import (
     FORMAT_SUFFIXES,
     FRAME_METRIC_COLUMNS,
@@ -52,7 +53,7 @@ from .jobs import NetworkSettings, OutputOptions, PredictionJob, prepare_predict
 from .metrics import DEFAULT_MAX_FB_ERROR, DEFAULT_RELATIVE_FB_ERROR, aggregate_metrics
 from .model import resolve_device
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS
-from .precision import PRECISIONS
+from .precision import INFERENCE_PRECISIONS, PRECISIONS
 from .training import RECIPES
 from .weights import convert_checkpoint
 
@@ -119,10 +120,19 @@ def progress_bar_wanted() -> bool:
 # --------------------------------------------------------------------------------- predict
 def predict(arguments: argparse.Namespace) -> int:
     """``bidastereo predict``: write the disparity (and more) of every frame of a stereo video."""
+    if live_input_given(arguments):
+        return predict_live(arguments)
+    if arguments.left is None:
+        raise InputError(
+            "predict needs LEFT [RIGHT] (frame folders or videos), or live input: --left-camera N --right-camera N, "
+            "or --sbs-camera N"
+        )
     prepared = prepare_prediction(prediction_job(arguments, arguments.left, arguments.right, arguments.out))
     logger.info(
         "input: %d x %d (HxW), %s frames", *prepared.input_size, prepared.total or "unknown number of"
     )
+    if prepared.rectification_note is not None:
+        print(prepared.rectification_note)
     report = run_prediction(prepared, progress=progress_bar_wanted())
     if report.complete:
         print(f"every output exists already in '{arguments.out}'; nothing to do")
@@ -142,6 +152,71 @@ def predict(arguments: argparse.Namespace) -> int:
     return 0
 
 
+def network_options(arguments: argparse.Namespace) -> NetworkSettings:
+    """The network settings of ``predict``'s and ``predict-many``'s options."""
+    return NetworkSettings(
+        iters=arguments.iters,
+        window=arguments.window,
+        overlap=arguments.overlap,
+        schedule=arguments.schedule,
+        carry_state=arguments.carry_state,
+        flow=arguments.flow,
+        precision=arguments.precision,
+        device=arguments.device,
+        lookahead=arguments.lookahead,
+    )
+
+
+def live_input_given(arguments: argparse.Namespace) -> bool:
+    """Whether ``predict`` reads cameras (``--left-camera``/``--right-camera`` or ``--sbs-camera``)."""
+    return any(getattr(arguments, name) is not None for name in ("left_camera", "right_camera", "sbs_camera"))
+
+
+def predict_live(arguments: argparse.Namespace) -> int:
+    """``predict`` on live input: the online schedule, frames dropped when the model falls behind."""
+    from .live import LiveJob, camera_source, run_live
+
+    if arguments.left is not None:
+        raise InputError("pass either input files (LEFT [RIGHT]) or cameras (--left-camera/--sbs-camera), not both")
+    if arguments.sbs_camera is not None and (arguments.left_camera is not None or arguments.right_camera is not None):
+        raise InputError("pass --sbs-camera alone, or --left-camera with --right-camera")
+    if arguments.sbs_camera is None and (arguments.left_camera is None or arguments.right_camera is None):
+        raise InputError(
+            "two cameras need both --left-camera and --right-camera (one side-by-side device: --sbs-camera)"
+        )
+    file_only = {
+        "--resume": arguments.resume, "--calibration": arguments.calibration is not None,
+        "--rectify": arguments.rectify is not None, "--ply": bool(arguments.ply),
+    }  # fmt: skip
+    unsupported = [option for option, used in file_only.items() if used]
+    if unsupported:
+        raise InputError(f"{', '.join(unsupported)} apply to input files, not to live cameras")
+    sbs = arguments.sbs_camera is not None
+    job = LiveJob(
+        camera_source(arguments.sbs_camera if sbs else arguments.left_camera),
+        None if sbs else camera_source(arguments.right_camera),
+        Path(arguments.out),
+        arguments.checkpoint,
+        outputs=output_options(arguments),
+        network=network_options(arguments),
+        resize=arguments.resize,
+        drop=not arguments.no_drop,
+        overwrite=arguments.overwrite,
+        threads=arguments.threads,
+        max_frames=arguments.max_frames,
+    )
+    report = run_live(job)
+    elapsed = max(report.seconds, 1e-9)
+    ended = "stopped by Ctrl-C" if report.interrupted else "the input ended"
+    print(
+        f"{report.frames_written} frames in {elapsed:.1f} s ({report.frames_written / elapsed:.2f} frames/s; {ended}): "
+        f"{report.frames_captured} captured, {report.frames_dropped} dropped"
+        f"{' (--no-drop: none)' if arguments.no_drop else ''}; wrote {report.files_written} files in '{arguments.out}'"
+    )
+    print(report.latency_line())
+    return 0
+
+
 def prediction_job(
     arguments: argparse.Namespace, left: str | Path, right: str | Path | None, out: str | Path
 ) -> PredictionJob:
@@ -152,20 +227,25 @@ def prediction_job(
         out=Path(out),
         checkpoint=arguments.checkpoint,
         outputs=output_options(arguments),
-        network=NetworkSettings(
-            iters=arguments.iters,
-            window=arguments.window,
-            overlap=arguments.overlap,
-            schedule=arguments.schedule,
-            carry_state=arguments.carry_state,
-            flow=arguments.flow,
-            precision=arguments.precision,
-            device=arguments.device,
-        ),
+        network=network_options(arguments),
         resize=arguments.resize,
         existing="overwrite" if arguments.overwrite else "resume" if arguments.resume else "refuse",
         threads=arguments.threads,
+        calibration=tuple(calibration_files(arguments.calibration)),
+        auto_rectify=arguments.rectify == "auto",
+        alpha=arguments.alpha,
+        check_rectification=not arguments.no_rectification_check,
     )
+
+
+def calibration_files(files: list[str] | None) -> list[str]:
+    """``--calibration``'s one file or pair of files (none: ``[]``)."""
+    if files is not None and len(files) > 2:
+        raise InputError(
+            f"--calibration takes one file or a pair (intrinsics + extrinsics, left + right camera_info), got "
+            f"{len(files)}: {' '.join(files)}; put --calibration after the inputs"
+        )
+    return files or []
 
 
 def predict_many(arguments: argparse.Namespace) -> int:
@@ -195,8 +275,11 @@ def output_options(arguments: argparse.Namespace) -> OutputOptions:
     visualisations = tuple(dict.fromkeys(arguments.viz or ()))
     ply_frames = frozenset(arguments.ply or ())
     needs_camera = arguments.depth or bool(ply_frames)
-    if needs_camera and (arguments.focal is None or arguments.baseline is None):
-        raise InputError("--depth and --ply need --focal (in pixels, at the input size) and --baseline")
+    uncalibrated = arguments.calibration is None and arguments.rectify is None  # --rectify auto: the job says why not
+    if needs_camera and uncalibrated and (arguments.focal is None or arguments.baseline is None):
+        raise InputError(
+            "--depth and --ply need --calibration FILE, or --focal (in pixels, at the input size) and --baseline"
+        )
     if not needs_camera and (arguments.focal is not None or arguments.baseline is not None):
         logger.warning("--focal and --baseline are used only with --depth or --ply; ignoring them")
     if arguments.viz_max is not None and not visualisations:
@@ -211,6 +294,45 @@ def output_options(arguments: argparse.Namespace) -> OutputOptions:
         viz_fps=arguments.viz_fps,
         ply_frames=ply_frames,
     )
+
+
+# --------------------------------------------------------------------------------- rectify
+def rectify(arguments: argparse.Namespace) -> int:
+    """``bidastereo rectify``: the rectified frames (``OUT/left``, ``OUT/right``, PNG, named as the
+    outputs of ``predict``) and the rectified rig's calibration (``OUT/calibration.yml``)."""
+    from .calibration import write_calibration
+    from .io import open_stereo, write_rgb_png
+
+    files = calibration_files(arguments.calibration)
+    reader = open_stereo(
+        arguments.left, arguments.right, calibration=files[0] if len(files) == 1 else tuple(files), alpha=arguments.alpha
+    )
+    out = Path(arguments.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out '{out}' is a file, not a folder")
+    present = [path for path in (out / "calibration.yml",) if path.exists()]
+    present += [path for side in ("left", "right") if (out / side).is_dir() for path in sorted((out / side).iterdir())]
+    if present and not arguments.overwrite:
+        raise OutputExistsError(
+            f"'{out}' holds outputs of an earlier run ({len(present)} files, e.g. '{present[0]}'); pass --overwrite "
+            "to replace them"
+        )
+    for side in ("left", "right"):
+        (out / side).mkdir(parents=True, exist_ok=True)
+    count = 0
+    for index, (left, right) in enumerate(reader):
+        name = reader.frame_name(index)
+        write_rgb_png(out / "left" / f"{name}.png", left, overwrite=arguments.overwrite)
+        write_rgb_png(out / "right" / f"{name}.png", right, overwrite=arguments.overwrite)
+        count += 1
+    rectified = reader.rectification.calibration
+    write_calibration(out / "calibration.yml", rectified, overwrite=arguments.overwrite)
+    geometry = reader.rectification.geometry
+    print(
+        f"wrote {count} rectified pairs and calibration.yml in '{out}' (rectified focal length {geometry.focal_px:.2f} "
+        f"px, baseline {geometry.baseline:.4g} {geometry.unit or '(the unit of T)'})"
+    )
+    return 0
 
 
 # --------------------------------------------------------------------------------- convert-weights
@@ -530,7 +652,7 @@ def positive_integer(text: str) -> int:
 
 # --------------------------------------------------------------------------------- parser and main
 def build_parser() -> argparse.ArgumentParser:
-    """The ``bidastereo`` argument parser with its seven commands (the module's docstring lists them)."""
+    """The ``bidastereo`` argument parser with its eight commands (the module's docstring lists them)."""
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="diagnostics on stderr (-vv: more)")
     parser = argparse.ArgumentParser(
@@ -553,16 +675,60 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_synth_arguments(commands.add_parser("synth", parents=[common], help="a synthetic stereo clip with ground truth"))
     add_train_arguments(commands.add_parser("train", parents=[common], help="train or fine-tune the stereo network"))
+    add_rectify_arguments(commands.add_parser("rectify", parents=[common], help="rectify frames with a calibration"))
     return parser
+
+
+def add_rectification_options(run: argparse.ArgumentParser, *, required: bool = False) -> None:
+    """``--calibration`` and ``--alpha`` (``predict``, ``predict-many``, ``rectify``)."""
+    run.add_argument(
+        "--calibration", nargs="+", metavar="FILE", required=required,
+        help="rectify with this calibration: OpenCV YAML/XML/JSON (or intrinsics.yml extrinsics.yml), Kalibr "
+        "camchain.yaml, ROS left.yaml right.yaml, Middlebury calib.txt (docs/calibration.md); after the inputs",
+    )
+    run.add_argument(
+        "--alpha", type=float, default=0.0,
+        help="OpenCV's free scaling of the rectified frames: 0 valid pixels only (default), 1 all pixels, -1 OpenCV's default",
+    )
+
+
+def add_rectify_arguments(run: argparse.ArgumentParser) -> None:
+    """The options of ``rectify``."""
+    run.add_argument("left", help="left frame folder, left video, or a side-by-side video")
+    run.add_argument("right", nargs="?", help="right frame folder or right video (none for side-by-side)")
+    run.add_argument("--out", required=True, metavar="DIR", help="output folder: left/, right/, calibration.yml")
+    add_rectification_options(run, required=True)
+    run.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    run.set_defaults(command=rectify)
 
 
 def add_predict_arguments(run: argparse.ArgumentParser) -> None:
     """The options of ``predict``."""
-    run.add_argument("left", help="left frame folder, left video, or a side-by-side video")
+    run.add_argument("left", nargs="?", help="left frame folder, left video, or a side-by-side video")
     run.add_argument("right", nargs="?", help="right frame folder or right video (none for side-by-side)")
     run.add_argument("--out", required=True, metavar="DIR", help="output folder")
     add_prediction_options(run)
+    add_live_options(run)
     run.set_defaults(command=predict)
+
+
+def add_live_options(run: argparse.ArgumentParser) -> None:
+    """``predict``'s live input, through cv2.VideoCapture: a device index, a stream URL, or a video
+    file read at its frame rate."""
+    live = run.add_argument_group("live input (instead of LEFT [RIGHT]; runs --schedule online)")
+    live.add_argument(
+        "--left-camera", metavar="DEVICE", help="left camera: an index such as 0, a stream URL or a video file"
+    )
+    live.add_argument("--right-camera", metavar="DEVICE", help="right camera, as --left-camera")
+    live.add_argument("--sbs-camera", metavar="DEVICE", help="one side-by-side camera (left | right in each frame)")
+    live.add_argument(
+        "--no-drop", action="store_true",
+        help="keep every frame (default: when the model falls behind, only the newest frame waits; the others "
+        "are dropped and counted)",
+    )
+    live.add_argument(
+        "--max-frames", type=positive_integer, metavar="N", help="stop after N frames (default: at the end, or Ctrl-C)"
+    )
 
 
 def add_predict_many_arguments(run: argparse.ArgumentParser) -> None:
@@ -592,15 +758,20 @@ def add_prediction_options(run: argparse.ArgumentParser) -> None:
         "--overlap", type=int, help=f"frames shared by windows (stream; default: {recommended} max(1, window // 5))"
     )
     run.add_argument("--iters", type=even_iterations, help=f"refinement iterations (default: {recommended} 20)")
-    run.add_argument("--schedule", choices=("stream", "official"), help=f"default: {recommended} stream")
+    run.add_argument("--schedule", choices=("stream", "official", "online"), help=f"default: {recommended} stream")
+    run.add_argument(
+        "--lookahead", type=non_negative_integer,
+        help="online schedule: frames a frame waits for before its disparity is final (default 0, causal)",
+    )
     run.add_argument(
         "--flow", choices=registered_flow_backends(), help="default: the checkpoint's (raft for the authors')"
     )
     run.add_argument("--device", help="cpu, cuda, cuda:1, mps (default: CUDA, else MPS, else CPU)")
     run.add_argument(
-        "--precision", choices=PRECISIONS, default="fp32",
+        "--precision", choices=INFERENCE_PRECISIONS, default="fp32",
         help="fp32 (exact, default), bf16 (CPU, CUDA: 2.1x the frames/s of fp32 measured on an AMD EPYC with "
-        "AVX-512 BF16, no AMX; the gain depends on the CPU), fp16 (CUDA, MPS)",
+        "AVX-512 BF16, no AMX; a CPU without bf16 arithmetic runs fp32 instead), fp16 (CUDA, MPS), auto (bf16 "
+        "where the device has bf16 arithmetic, else fp32)",
     )
     run.add_argument(
         "--carry-state", action=argparse.BooleanOptionalAction,
@@ -610,6 +781,15 @@ def add_prediction_options(run: argparse.ArgumentParser) -> None:
         "--threads", type=positive_integer,
         help="torch CPU threads (default: all cores for predict, --cpus-per-task for predict-many); the same "
         "count gives the same bits",
+    )
+    add_rectification_options(run)
+    run.add_argument(
+        "--rectify", choices=("auto",),
+        help="auto: no calibration; estimate a rectification from the frames' matched features (relative depth only)",
+    )
+    run.add_argument(
+        "--no-rectification-check", action="store_true",
+        help="skip the check that stops input that is not rectified or looks swapped",
     )
     existing = run.add_mutually_exclusive_group()
     existing.add_argument("--overwrite", action="store_true", help="replace existing outputs")

@@ -57,13 +57,15 @@ from ._version import __version__
 from .errors import CheckpointError, InputError, ShapeError
 from .flow import registered_flow_backends
 from .hub import PRETRAINED, list_pretrained, packaged_checkpoint
-from .io import StereoFrameFolders, StereoReader, open_stereo, remove_stale_temporaries
+from .io import RectifiedStereo, StereoFrameFolders, StereoReader, open_stereo, remove_stale_temporaries
 from .io.atomic import write_bytes_atomically
 from .io.frames import StereoPair
 from .io.images import FrameSize, resize_frame
 from .model import StereoVideoModel, _progress_reporter, resolve_device, resolve_settings
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, OutputOptions, PredictionWriter
-from .precision import PRECISIONS, check_precision
+from .precision import INFERENCE_PRECISIONS, check_precision, resolve_precision
+from .rectification import estimate_rectification
+from .rectification_check import check_rectification
 from .schedule import Schedule, StreamSchedule, Window, plan
 from .settings import check_settings
 from .weights import TrainedMetadata, read_trained_metadata
@@ -123,6 +125,7 @@ class NetworkSettings:
     flow: str | None = None  # a registered backend name; None: the checkpoint's (raft for the authors')
     precision: str = "fp32"
     device: str | None = None  # None: CUDA, else MPS, else the CPU
+    lookahead: int | None = None  # the "online" schedule's only (None there: 0)
 
 
 @dataclass(frozen=True)
@@ -137,6 +140,13 @@ class PredictionJob:
     leaves it as it is, which for a fresh process is every core). The same
     job with the same thread count gives the same bits in any process; float sums with another
     count may differ in the last bits.
+
+    Rectification (``docs/calibration.md``): ``calibration``, a calibration file or a pair of them,
+    rectifies the input on the fly (``alpha``: OpenCV's free scaling), and depth and point clouds
+    then take the focal length and baseline from it and come on the original left image's pixels
+    and camera frame; ``auto_rectify`` estimates a rectification from the frames instead (no depth:
+    it is relative only). ``check_rectification``: stop before any work on input (after
+    rectifying) that is not rectified or looks swapped (:mod:`bidastereo.rectification_check`).
     """
 
     left: Path | str  # paths may be given as strings; the job holds them as Paths
@@ -149,8 +159,14 @@ class PredictionJob:
     existing: ExistingOutputs = "refuse"
     frames: range | None = None
     threads: int | None = None
+    calibration: tuple[Path | str, ...] | Path | str = ()  # a file or a pair; held as a tuple of Paths
+    auto_rectify: bool = False
+    alpha: float = 0.0
+    check_rectification: bool = True
 
     def __post_init__(self) -> None:
+        calibration = (self.calibration,) if isinstance(self.calibration, (str, os.PathLike)) else self.calibration
+        object.__setattr__(self, "calibration", tuple(Path(path) for path in calibration))
         object.__setattr__(self, "left", Path(self.left))
         object.__setattr__(self, "right", None if self.right is None else Path(self.right))
         object.__setattr__(self, "out", Path(self.out))
@@ -205,6 +221,7 @@ class PreparedPrediction:
     names: list[str] | None  # the left images' stems of frame folders; None for videos
     input_size: FrameSize
     writer: PredictionWriter
+    rectification_note: str | None = None  # what the rectification stage measured, for the command line
 
     @property
     def total(self) -> int | None:
@@ -215,8 +232,9 @@ class PreparedPrediction:
         return self.reader.frame_name(index)
 
 
-def check_outputs(options: OutputOptions) -> None:
-    """One :class:`InputError` for the first bad field of ``options``."""
+def check_outputs(options: OutputOptions, *, calibrated: bool = False) -> None:
+    """One :class:`InputError` for the first bad field of ``options`` (``calibrated``: the input
+    comes with a calibration, which gives depth and point clouds their focal length and baseline)."""
     for name in options.formats:
         if name not in DISPARITY_SUFFIXES:
             raise InputError(f"unknown disparity format {name!r} (choose from {', '.join(DISPARITY_SUFFIXES)})")
@@ -225,8 +243,12 @@ def check_outputs(options: OutputOptions) -> None:
     for name in options.visualisations:
         if name not in VISUALISATIONS:
             raise InputError(f"unknown visualisation {name!r} (choose from {', '.join(VISUALISATIONS)})")
-    if (options.depth or options.ply_frames) and (options.focal is None or options.baseline is None):
-        raise InputError("depth and point clouds need focal (in pixels, at the input size) and baseline")
+    if calibrated and (options.focal is not None or options.baseline is not None):
+        raise InputError("focal and baseline come from the calibration; leave them out")
+    if (options.depth or options.ply_frames) and not calibrated and (options.focal is None or options.baseline is None):
+        raise InputError(
+            "depth and point clouds need focal (in pixels, at the input size) and baseline, or a calibration"
+        )
     for name in ("focal", "baseline", "viz_max", "viz_fps"):
         value = getattr(options, name)
         if value is not None and not (isinstance(value, (int, float)) and value > 0 and np.isfinite(value)):
@@ -235,13 +257,30 @@ def check_outputs(options: OutputOptions) -> None:
         raise InputError(f"point-cloud frames must be frame indices >= 0, got {sorted(options.ply_frames)!r}")
 
 
+def _check_rectification_options(job: PredictionJob) -> None:
+    """A calibration of one or two files, or auto_rectify (without depth), not both; alpha in range."""
+    if len(job.calibration) > 2:
+        raise InputError(f"calibration is one file or a pair of files, got {len(job.calibration)}")
+    if job.calibration and job.auto_rectify:
+        raise InputError("pass a calibration or auto_rectify (--rectify auto), not both")
+    if job.auto_rectify and (job.outputs.depth or job.outputs.ply_frames):
+        raise InputError(
+            "depth and point clouds need a calibration: a rectification estimated from the frames (--rectify auto) "
+            "knows neither the focal length nor the baseline, so its depth is relative only (up to an unknown "
+            "scale and a projective warp); pass --calibration FILE for depth in metres"
+        )
+    if not (job.alpha == -1 or 0 <= job.alpha <= 1):
+        raise InputError(f"alpha must be -1 (OpenCV's default scaling) or between 0 and 1, got {job.alpha!r}")
+
+
 def check_job(job: PredictionJob) -> None:
     """The checks of a job's own fields, its checkpoint and its network settings with the
     checkpoint's recommendation (its header only is read; not the input): one
     :class:`InputError` (or :class:`~bidastereo.errors.CheckpointError`) for the first bad one."""
     if not isinstance(job, PredictionJob):
         raise InputError(f"expected a bidastereo.jobs.PredictionJob, got a {type(job).__name__}")
-    check_outputs(job.outputs)
+    _check_rectification_options(job)
+    check_outputs(job.outputs, calibrated=bool(job.calibration))
     if job.existing not in ("refuse", "overwrite", "resume"):
         raise InputError(f"existing must be 'refuse', 'overwrite' or 'resume', got {job.existing!r}")
     if job.threads is not None and (not isinstance(job.threads, int) or job.threads < 1):
@@ -251,8 +290,8 @@ def check_job(job: PredictionJob) -> None:
     network = job.network
     if network.flow is not None and network.flow not in registered_flow_backends():
         raise InputError(f"unknown flow backend {network.flow!r} (registered: {', '.join(registered_flow_backends())})")
-    if network.precision not in PRECISIONS:
-        raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {network.precision!r}")
+    if network.precision not in INFERENCE_PRECISIONS:
+        raise InputError(f"precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {network.precision!r}")
     if job.frames is not None:
         if not isinstance(job.frames, range) or job.frames.step != 1 or job.frames.start < 0 or not job.frames:
             raise InputError(f"frames must be a non-empty range of frame indices >= 0 with step 1, got {job.frames!r}")
@@ -300,6 +339,7 @@ def network_settings(network: NetworkSettings, trained: TrainedMetadata | None) 
         overlap=network.overlap,
         carry_state=network.carry_state,
         schedule=network.schedule,
+        lookahead=network.lookahead,
     )
     iters, schedule, carry_state = check_settings(**chosen)
     return schedule, {
@@ -310,7 +350,7 @@ def network_settings(network: NetworkSettings, trained: TrainedMetadata | None) 
         "schedule": schedule.name,
         "flow": network.flow or (trained.flow if trained is not None else "raft"),
         "precision": network.precision,
-    }
+    } | ({"lookahead": schedule.lookahead} if schedule.name == "online" else {})  # earlier runs recorded none
 
 
 def run_settings(
@@ -336,7 +376,17 @@ def run_settings(
         "focal": options.focal,
         "baseline": options.baseline,
         "viz_max": options.viz_max,
-    } | dict(extra or {})
+        "rectification": _rectification_record(job),
+    } | {key: network[key] for key in ("lookahead",) if key in network} | dict(extra or {})
+
+
+def _rectification_record(job: PredictionJob) -> dict[str, object] | None:
+    """How the input is rectified, for predict.json (``None``: it is not; earlier runs recorded nothing)."""
+    if job.auto_rectify:
+        return {"estimated_from_frames": True}
+    if job.calibration:
+        return {"calibration": [str(path.resolve()) for path in job.calibration], "alpha": job.alpha}
+    return None
 
 
 def first_frame_size(reader: StereoReader) -> FrameSize:
@@ -375,9 +425,10 @@ def prepare_prediction(
     device = resolve_device(job.network.device)
     checkpoint = checked_checkpoint(job.checkpoint)
     schedule, network = network_settings(job.network, checkpoint_metadata(checkpoint))
-    check_precision(network["precision"], device)
-    reader = open_stereo(job.left, job.right)
-    names = reader.frame_names if isinstance(reader, StereoFrameFolders) else None
+    check_precision(resolve_precision(network["precision"], device), device)
+    calibration = (job.calibration[0] if len(job.calibration) == 1 else job.calibration) or None
+    reader = open_stereo(job.left, job.right, calibration=calibration, alpha=job.alpha)
+    names = reader.frame_names if isinstance(reader, (StereoFrameFolders, RectifiedStereo)) else None
     input_size = first_frame_size(reader)
     if reader.frame_count is not None:
         check_point_cloud_frames(job.outputs.ply_frames, reader.frame_count)
@@ -391,9 +442,24 @@ def prepare_prediction(
         existing=policy,
         scale_frames=schedule.window_size,
         folder_ready=folder_ready,
+        rectification=reader.rectification if isinstance(reader, RectifiedStereo) else None,
     )
     writer.check(names)
-    return PreparedPrediction(job, checkpoint, schedule, network, reader, names, input_size, writer)
+    reader, note = _rectification_stage(job, reader)
+    return PreparedPrediction(job, checkpoint, schedule, network, reader, names, input_size, writer, note)
+
+
+def _rectification_stage(job: PredictionJob, reader: StereoReader) -> tuple[StereoReader, str | None]:
+    """``auto_rectify``'s estimate, then the check of what the network will see; and what they measured."""
+    notes = []
+    if job.auto_rectify:
+        rectification, residual = estimate_rectification(reader)
+        reader = RectifiedStereo(reader, rectification)
+        notes.append(f"rectification estimated from the frames: residual median |dy| {residual:.2f} px")
+    if job.check_rectification:
+        measured = check_rectification(reader)
+        notes.append(f"rectification check: {measured.summary()}")
+    return reader, "; ".join(notes) or None
 
 
 def load_model(prepared: PreparedPrediction, *, progress: bool = False) -> StereoVideoModel:
@@ -415,7 +481,11 @@ def _reproduced(
 ) -> bool:
     """Whether a run from window ``run_window``'s start (to the end of window ``stop_window - 1``,
     or of the video) emits the frames of windows ``first_window .. stop_window - 1`` from the same
-    windows as the whole run, each after at least ``warmup`` windows of its own (or from frame 0)."""
+    windows as the whole run, each after at least ``warmup`` windows of its own (or from frame 0).
+    An ``"online"`` run restarts at frame 0 only: restarted elsewhere, it would compute its first
+    flow pair's frame encodings together, where the whole run computed them one push apart."""
+    if run_window > 0 and schedule.name == "online":
+        return False
     start = steps[run_window][0].start
     stop = total if stop_window == len(steps) else steps[stop_window - 1][0].stop
     part = plan(schedule, stop - start)
@@ -529,7 +599,8 @@ def run_prediction(
         threads = torch.get_num_threads()
         if model is None:
             model = load_model(prepared, progress=progress is not None and progress is not False)
-        states = _MotionStateStore(job.out / MOTION_STATE_FOLDER, prepared.settings["carry_state"] and segment is None)
+        stored = prepared.settings["carry_state"] and segment is None and prepared.settings["schedule"] == "stream"
+        states = _MotionStateStore(job.out / MOTION_STATE_FOLDER, stored)  # online runs restart at frame 0
         injected = None
         if inject_from is not None:
             injected = {inject_from[0] - run.start: {frame - run.start: s for frame, s in inject_from[1].items()}}
@@ -556,6 +627,7 @@ def run_prediction(
             overlap=prepared.settings["overlap"],
             carry_state=prepared.settings["carry_state"],
             schedule=prepared.settings["schedule"],
+            lookahead=prepared.settings.get("lookahead"),
             precision=prepared.settings["precision"],
             motion_states=injected,
             on_motion_states=store if states.enabled else None,

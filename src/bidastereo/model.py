@@ -28,10 +28,12 @@ from .errors import CheckpointError, InputError
 from .flow import FlowBackend, create_flow_backend
 from .hub import resolve_checkpoint
 from .inputs import known_length, stereo_pairs
+from .io.frames import RectifiedStereo
 from .network import RAFT, BiDAStereoNet
 from .online import OnlineStream, run_online
 from .ops import Padding
-from .precision import check_precision
+from .precision import check_precision, resolve_precision
+from .rectification import RectifiedGeometry
 from .schedule import Schedule
 from .settings import DEFAULT_SETTINGS, check_settings, resolve_settings
 from .streaming import WindowOptions, run_schedule
@@ -60,6 +62,7 @@ class DisparityResult:
     disparity: DisparityVideo  # float32 CPU, positive disparities in pixels of the input frames
     settings: Mapping[str, object]  # iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, device
     elapsed_seconds: float
+    geometry: RectifiedGeometry | None = None  # the rectified camera of a calibrated input (RectifiedStereo)
     num_frames: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -69,11 +72,28 @@ class DisparityResult:
     def frames_per_second(self) -> float:
         return self.num_frames / self.elapsed_seconds if self.elapsed_seconds > 0 else float("inf")
 
-    def depth(self, focal_px: float, baseline: float) -> DisparityVideo:
-        """Depth ``focal_px * baseline / disparity`` in the unit of ``baseline``; 0 where disparity is 0."""
+    def depth(self, focal_px: float | None = None, baseline: float | None = None) -> DisparityVideo:
+        """Depth ``focal_px * baseline / disparity`` in the unit of ``baseline``; 0 where disparity is 0.
+
+        Without arguments, :attr:`geometry` (the input was a calibrated ``RectifiedStereo``) gives the
+        rectified focal length, the baseline (in the calibration's unit) and Middlebury's ``doffs``
+        (``depth = f B / (d + doffs)``). Depth is on the rectified grid, as the disparity;
+        ``reader.rectification.depth_on_left`` puts a frame on the original left image's pixels.
+        """
         from .io import disparity_to_depth
 
-        return disparity_to_depth(self.disparity, focal_px, baseline)
+        if focal_px is not None or baseline is not None:
+            if focal_px is None or baseline is None:
+                raise InputError("depth() takes both focal_px and baseline, or neither (with a calibrated input)")
+            return disparity_to_depth(self.disparity, focal_px, baseline)
+        if self.geometry is None:
+            raise InputError(
+                "depth() needs focal_px and baseline: the input had no calibration (predict a reader opened with "
+                "open_stereo(..., calibration=...) to take them from it)"
+            )
+        known = self.disparity > 0
+        shifted = torch.where(known, self.disparity + self.geometry.doffs, torch.zeros_like(self.disparity))
+        return disparity_to_depth(shifted, self.geometry.focal_px, self.geometry.baseline)
 
 
 def _mps_available() -> bool:
@@ -347,8 +367,9 @@ class StereoVideoModel:
         settings; see :func:`resolve_settings`), else the default below. ``result.settings``
         reports the values used.
 
-        * ``iters``: refinement iterations at 1/4 resolution (even, >= 2; half as many at 1/8 and
-          1/16; default 20).
+        * ``iters``: refinement iterations at the cascade's finest scale (1/4 for the released
+          networks, 1/8 for ``BiDAStereoConfig.fast()``), half as many at each coarser one (even,
+          >= 2; default 20).
         * ``window``: frames processed jointly (default 20). ``overlap``: frames consecutive
           windows share (``"stream"`` only; default ``max(1, window // 5)``).
         * ``carry_state``: start shared frames from the previous window's motion state
@@ -385,7 +406,8 @@ class StereoVideoModel:
             "allow_tf32": options.allow_tf32,
             "device": str(self.device),
         } | ({"lookahead": plan.lookahead} if plan.name == "online" else {})
-        return DisparityResult(torch.stack(frames), settings, elapsed)
+        geometry = left.geometry if isinstance(left, RectifiedStereo) and right is None else None
+        return DisparityResult(torch.stack(frames), settings, elapsed, geometry)
 
     def online(
         self,
@@ -433,6 +455,7 @@ class StereoVideoModel:
             lookahead=lookahead,
         )
         iters, plan, carry_state = check_settings(**chosen)
+        precision = resolve_precision(precision, self.device)
         check_precision(precision, self.device)
         options = WindowOptions(
             iters, share_between_windows=plan.name != "official", carry_state=carry_state, precision=precision,

@@ -7,10 +7,10 @@ Layout of the output folder (``NAME``: the left frame's stem for image folders,
     OUT/disparity/NAME.npy        float32 [H, W] (--format npy, the default)
     OUT/disparity/NAME.png        16-bit PNG, disparity * 256 (--format png16)
     OUT/disparity/NAME.pfm        float32 PFM (--format pfm)
-    OUT/depth/NAME.npy|.pfm       float32 depth (--depth)
+    OUT/depth/NAME.npy|.pfm       float32 depth (--depth; with --calibration: on the original left pixels)
     OUT/viz/NAME.png              colourised disparity (--viz png)
     OUT/viz.mp4                   the same as a video (--viz mp4)
-    OUT/pointcloud/NAME.ply       coloured point cloud (--ply FRAMES)
+    OUT/pointcloud/NAME.ply       coloured point cloud (--ply FRAMES; with --calibration: original left camera)
 
 Every file is written under a temporary name and renamed once complete (the writers of
 :mod:`bidastereo.io` do this), so an interrupted run leaves only complete files under these
@@ -46,6 +46,8 @@ from .io import (
     write_rgb_png,
 )
 from .io.atomic import remove_stale_temporaries
+from .io.pointcloud import write_point_cloud
+from .rectification import Rectification
 
 logger = logging.getLogger(__name__)
 
@@ -102,7 +104,9 @@ class PredictionWriter:
     held back until then. Use it as a context manager: a normal exit writes the held frames
     and finishes the video; an exception discards the unfinished video. ``folder_ready``: the
     folder was prepared already (:meth:`prepare_folder`, by another process), and other writers
-    may be writing other frames into it, so this one only writes its files.
+    may be writing other frames into it, so this one only writes its files. ``rectification``: the
+    calibrated input's (:class:`~bidastereo.rectification.Rectification`); depth and point clouds are
+    then on the original left image's pixels and camera frame, from its focal length and baseline.
     """
 
     def __init__(
@@ -114,8 +118,10 @@ class PredictionWriter:
         existing: ExistingPolicy,
         scale_frames: int,
         folder_ready: bool = False,
+        rectification: Rectification | None = None,
     ) -> None:
         self.folder = folder
+        self.rectification = rectification
         self.options = options
         self.settings = dict(settings)
         self.existing = existing
@@ -258,7 +264,10 @@ class PredictionWriter:
             path = self.folder / "disparity" / f"{name}{DISPARITY_SUFFIXES[format_name]}"
             self._save(path, _WRITERS[format_name], disparity)
         if options.depth:
-            depth = disparity_to_depth(disparity, options.focal, options.baseline)
+            if self.rectification is not None:
+                depth = self.rectification.depth_on_left(disparity)
+            else:
+                depth = disparity_to_depth(disparity, options.focal, options.baseline)
             for format_name in options.depth_formats:
                 self._save(
                     self.folder / "depth" / f"{name}{DISPARITY_SUFFIXES[format_name]}",
@@ -273,7 +282,10 @@ class PredictionWriter:
                 self._video.write(image)
         if index in options.ply_frames:
             path = self.folder / "pointcloud" / f"{name}.ply"
-            self._save(path, write_ply, disparity, left_image, options.focal, options.baseline)
+            if self.rectification is not None:
+                self._save(path, write_point_cloud, self.rectification.point_cloud(disparity, left_image))
+            else:
+                self._save(path, write_ply, disparity, left_image, options.focal, options.baseline)
 
     def _save(self, path: Path, writer: Callable[..., Path], *contents: object) -> None:
         """``writer(path, *contents)``, unless the file exists and the policy keeps existing files."""

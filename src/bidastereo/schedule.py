@@ -337,7 +337,9 @@ class OnlineSchedule(Schedule):
             raise InputError(f"window must be an integer >= 1, got {window_size}")
         lookahead = _integer(self.lookahead, "lookahead")
         if lookahead < 0:
-            raise InputError(f"lookahead must be an integer >= 0 (frames a frame waits for; 0: causal), got {lookahead}")
+            raise InputError(
+                f"lookahead must be an integer >= 0 (frames a frame waits for; 0: causal), got {lookahead}"
+            )
         object.__setattr__(self, "window_size", window_size)
         object.__setattr__(self, "lookahead", lookahead)
 

@@ -77,7 +77,7 @@ class Recipe:
     frames: int = 5
     height: int = 128
     width: int = 160
-    iters: int = 6  # refinement iterations at 1/4 (half at 1/8 and 1/16), as at inference
+    iters: int = 6  # refinement iterations at the finest scale (half at each coarser one), as at inference
     learning_rate: float = 4e-4
     weight_decay: float = 1e-5
     warmup: float = 0.05  # fraction of the steps the one-cycle schedule spends rising
@@ -196,14 +196,14 @@ COMPACT_GENERAL_STREAM_3_RECIPE = replace(
     scene={**COMPACT_GENERAL_STREAM_RECIPE.scene, "curved": 0.2},
 )
 #: The fast compact model (``BiDAStereoConfig.fast()``, issue 24), first stretch: from scratch on
-#: ``compact-general``'s data with larger crops, disparities up to 96 px, a fifth of the surfaces
-#: curved, 8 iterations (8 at 1/8, 4 at 1/16) and the loss doubled near depth edges. fp32 (the
-#: CPUs it was trained on have no bf16 arithmetic).
-#: ``bidastereo train runs/fast --recipe fast`` (docs/training.md).
+#: ``compact-general``'s data and crops (a first try at 192x256 with disparities up to 96 px still
+#: predicted a constant after 160 steps, docs/training.md), a fifth of the surfaces curved, 8
+#: iterations (8 at 1/8, 4 at 1/16) and the loss doubled near depth edges. fp32 (the CPUs it was
+#: trained on have no bf16 arithmetic). ``bidastereo train runs/fast --recipe fast`` (docs/training.md).
 FAST_RECIPE = Recipe(
-    config="fast", steps=360, batch_size=2, frames=5, height=192, width=256, iters=8, learning_rate=4e-4,
+    config="fast", steps=450, batch_size=2, frames=5, height=128, width=160, iters=8, learning_rate=4e-4,
     warmup=0.05, precision="fp32", seed=900_000, checkpoint_every=25, validate_every=100, edge_weight=1.0,
-    scene={**COMPACT_GENERAL_RECIPE.scene, "disparity_range": (1.0, 96.0), "curved": 0.2},
+    scene={**COMPACT_GENERAL_RECIPE.scene, "curved": 0.2},
     augment=COMPACT_GENERAL_RECIPE.augment,
 )
 #: The named recipes of ``bidastereo train --recipe``.

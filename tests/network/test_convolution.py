@@ -89,25 +89,32 @@ def test_float32_kernels_compute_bf16s_2d_convolution_and_its_gradient(monkeypat
 
 def test_fp32_convolutions_equal_the_plain_ones_to_rounding(monkeypatch: pytest.MonkeyPatch):
     """Outside autocast, Conv2d is nn.Conv2d bit for bit; Conv3d takes the 2D formulation exactly
-    for the kernels of faster_as_2d (the same sums in another order), whatever the bf16 setting."""
+    where faster_as_2d says (the same sums in another order), whatever the bf16 setting."""
     monkeypatch.setenv(CPU_BF16_ENV, "float32")
     torch.manual_seed(0)
     taken = []
     monkeypatch.setattr(convolution, "conv3d_as_2d", lambda *args: taken.append(True) or conv3d_as_2d(*args))
-    x = torch.randn(1, 16, 5, 12, 18)
-    for kernel, padding in KERNELS + [((1, 3, 3), (0, 1, 1)), ((3, 1, 1), (1, 0, 0)), ((1, 1, 7), (0, 0, 3))]:
-        conv3 = Conv3d(16, 8, kernel, padding=padding)
-        taken.clear()
-        result = conv3(x)
-        assert taken == ([True] if faster_as_2d(kernel) else []), kernel
-        torch.testing.assert_close(result, F.conv3d(x, conv3.weight, conv3.bias, padding=padding), atol=1e-5, rtol=1e-5)
+    for shape in ((1, 16, 5, 12, 18), (1, 32, 10, 70, 12)):  # PyTorch's slow path and oneDNN's
+        x = torch.randn(shape)
+        for kernel, padding in KERNELS + [((1, 3, 3), (0, 1, 1)), ((3, 1, 1), (1, 0, 0)), ((1, 1, 7), (0, 0, 3))]:
+            conv3 = Conv3d(shape[1], 8, kernel, padding=padding)
+            taken.clear()
+            result = conv3(x)
+            assert taken == ([True] if faster_as_2d(kernel, shape) else []), (kernel, shape)
+            expected = F.conv3d(x, conv3.weight, conv3.bias, padding=padding)
+            torch.testing.assert_close(result, expected, atol=1e-5, rtol=1e-5)
     conv2 = Conv2d(16, 8, 3, padding=1)
-    assert torch.equal(conv2(x[:, :, 0]), F.conv2d(x[:, :, 0], conv2.weight, conv2.bias, padding=1))
+    x = torch.randn(1, 16, 12, 18)
+    assert torch.equal(conv2(x), F.conv2d(x, conv2.weight, conv2.bias, padding=1))
 
 
-def test_the_2d_formulation_is_chosen_for_the_kernels_it_measured_faster_on():
-    assert faster_as_2d((5, 1, 1)) and faster_as_2d((3, 3, 3)) and faster_as_2d((1, 3, 3)) and faster_as_2d((1, 1, 15))
-    assert not faster_as_2d((1, 5, 1)) and not faster_as_2d((1, 1, 5)) and not faster_as_2d((1, 1, 7))
+def test_the_2d_formulation_is_chosen_where_it_measured_faster():
+    small, large = (1, 64, 10, 32, 40), (1, 64, 10, 64, 80)  # 20480 elements of B C T H: PyTorch's slow path
+    assert all(faster_as_2d(kernel, small) for kernel in ((3, 3, 3), (1, 3, 3), (1, 5, 1), (1, 1, 5), (5, 1, 1)))
+    assert faster_as_2d((1, 5, 5), small) is False  # wider than 3 both ways: oneDNN's path, plain
+    assert faster_as_2d((5, 1, 1), large) and faster_as_2d((1, 1, 15), large)
+    assert not any(faster_as_2d(kernel, large) for kernel in ((3, 3, 3), (1, 3, 3), (1, 5, 1), (1, 1, 5), (1, 1, 7)))
+    assert not faster_as_2d((3, 3, 3), (2, 64, 10, 32, 40))  # a batch of clips: oneDNN's path
 
 
 def test_the_float32_route_is_taken_where_asked_for_only(monkeypatch: pytest.MonkeyPatch):

@@ -12,6 +12,7 @@ from .atomic import AtomicFile, remove_stale_temporaries
 from .colour import DisparityColorizer, colorize_disparity
 from .depth import disparity_to_depth
 from .frames import (
+    RectifiedStereo,
     SideBySideVideo,
     StereoFrameFolders,
     StereoReader,
@@ -24,7 +25,7 @@ from .images import read_rgb_image, write_rgb_png
 from .npy import read_npy_disparity, write_npy_disparity
 from .pfm import read_pfm, write_pfm
 from .png16 import PNG16_MAX_DISPARITY, read_png16_disparity, write_png16_disparity
-from .pointcloud import PointCloud, disparity_to_point_cloud, read_ply, write_ply
+from .pointcloud import PointCloud, disparity_to_point_cloud, read_ply, write_ply, write_point_cloud
 from .video_writer import VideoWriter
 
 __all__ = [
@@ -33,6 +34,7 @@ __all__ = [
     "remove_stale_temporaries",
     "DisparityColorizer",
     "PointCloud",
+    "RectifiedStereo",
     "SideBySideVideo",
     "StereoFrameFolders",
     "StereoReader",
@@ -54,6 +56,7 @@ __all__ = [
     "write_npy_disparity",
     "write_pfm",
     "write_ply",
+    "write_point_cloud",
     "write_png16_disparity",
     "write_rgb_png",
 ]

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..calibration import StereoCalibration, read_calibration
 from ..errors import InputError, ReadError, ShapeError
+from ..rectification import Rectification, RectifiedGeometry
 from .atomic import PathLike
 from .images import FrameSize, bgr_to_rgb, check_frame_size, read_rgb_image, resize_frame
 
@@ -289,6 +290,38 @@ class SideBySideVideo(StereoReader):
                 yield self._resized(left, right)
 
 
+class RectifiedStereo(StereoReader):
+    """The pairs of ``reader``, rectified by ``rectification`` (its maps, computed once).
+
+    Frame count and names are the wrapped reader's; every frame must have the size the
+    rectification is for (:class:`~bidastereo.errors.ShapeError` otherwise). :attr:`geometry`:
+    the rectified camera (``None`` for an uncalibrated rectification), which
+    :meth:`~bidastereo.StereoVideoModel.predict` hands to its result.
+    """
+
+    def __init__(self, reader: StereoReader, rectification: Rectification) -> None:
+        super().__init__(None)
+        self.reader = reader
+        self.rectification = rectification
+        self.frame_names = getattr(reader, "frame_names", None)
+
+    @property
+    def geometry(self) -> RectifiedGeometry | None:
+        return self.rectification.geometry
+
+    @property
+    def frame_count(self) -> int | None:
+        return self.reader.frame_count
+
+    def frame_name(self, index: int) -> str:
+        return self.reader.frame_name(index)
+
+    def __iter__(self) -> Iterator[StereoPair]:
+        with closing(iter(self.reader)) as pairs:
+            for left, right in pairs:
+                yield self.rectification.rectify(left, right)
+
+
 def open_stereo(
     left: PathLike,
     right: PathLike | None = None,
@@ -305,27 +338,22 @@ def open_stereo(
 
     With ``calibration`` (a :class:`~bidastereo.calibration.StereoCalibration`, or the file or
     pair of files :func:`~bidastereo.calibration.read_calibration` reads), the reader is wrapped in
-    a :class:`~bidastereo.rectification.RectifiedStereo` that yields rectified pairs, with the
+    a :class:`RectifiedStereo` that yields rectified pairs, with the
     maps computed once for OpenCV's free scaling ``alpha``; ``resize`` cannot be combined with it
     (a calibration is for the frames' own resolution).
     """
     reader = _open_reader(left, right, resize)
     if calibration is None:
         return reader
-    from ..rectification import Rectification, RectifiedStereo  # which reads this module's readers
-
     if resize is not None:
         raise InputError("resize cannot be combined with a calibration, which is for the frames' own resolution")
     if not isinstance(calibration, StereoCalibration):
-        calibration = read_calibration(*calibration) if isinstance(calibration, tuple) else read_calibration(calibration)
-    size = calibration.image_size
-    if size is None:
-        with closing(iter(reader)) as pairs:
-            first = next(pairs, None)
-        if first is None:
-            raise InputError("the stereo input has no frames")
-        size = first[0].shape[:2]
-    return RectifiedStereo(reader, Rectification.from_calibration(calibration, size, alpha=alpha))
+        calibration = read_calibration(*(calibration if isinstance(calibration, tuple) else (calibration,)))
+    with closing(iter(reader)) as pairs:
+        first = next(pairs, None)
+    if first is None:
+        raise InputError("the stereo input has no frames")
+    return RectifiedStereo(reader, Rectification.from_calibration(calibration, first[0].shape[:2], alpha=alpha))
 
 
 def _open_reader(left: PathLike, right: PathLike | None, resize: FrameSize | None) -> StereoReader:

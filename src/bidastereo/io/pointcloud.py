@@ -104,6 +104,11 @@ def write_ply(
     ``binary=True`` writes ``binary_little_endian`` (compact), ``False`` writes ASCII.
     """
     cloud = disparity_to_point_cloud(disparity, image, focal_px, baseline, cx, cy, max_depth)
+    return write_point_cloud(path, cloud, binary=binary, overwrite=overwrite)
+
+
+def write_point_cloud(path: PathLike, cloud: PointCloud, *, binary: bool = True, overwrite: bool = False) -> Path:
+    """Write the points and colours of ``cloud`` as PLY (``binary_little_endian``, or ASCII)."""
     vertex_format = "binary_little_endian" if binary else "ascii"
     property_lines = [
         f"property {'float' if _VERTEX_DTYPE[name].kind == 'f' else 'uchar'} {name}"

@@ -10,8 +10,8 @@ and for 3D kernels the fastest float32 formulation: PyTorch sends the ConvGRU's 
 narrow 1x1x5 convolutions and the 3x3x3 heads to its slow im2col path, while the same sums written as 2D
 convolutions run on oneDNN.
 
-float32 on a CPU takes the 2D formulation too, for the kernels where it measured faster
-(:func:`faster_as_2d`; benchmarks/README.md): the result is the same sums in another order, so
+float32 on a CPU takes the 2D formulation too, for the kernels and inputs where it measured
+faster (:func:`faster_as_2d`; benchmarks/README.md): the result is the same sums in another order, so
 equal to ``nn.Conv3d``'s to float32 rounding. Elsewhere (CPUs with bf16 arithmetic, GPUs) the
 layers are ``nn.Conv2d`` and ``nn.Conv3d`` unchanged.
 """
@@ -52,7 +52,7 @@ class Conv3d(nn.Conv3d):
                 if plain:
                     return super()._conv_forward(x, w, b).to(torch.bfloat16)
                 return conv3d_as_2d(x, w, b, self.padding).to(torch.bfloat16)
-        if not plain and _float32_on_cpu(input) and faster_as_2d(self.kernel_size):
+        if not plain and _float32_on_cpu(input) and faster_as_2d(self.kernel_size, tuple(input.shape)):
             return conv3d_as_2d(input, weight, bias, self.padding)
         return super()._conv_forward(input, weight, bias)
 
@@ -62,15 +62,28 @@ def _float32_on_cpu(x: Tensor) -> bool:
     return x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
 
 
-def faster_as_2d(kernel: tuple[int, int, int]) -> bool:
-    """Whether :func:`conv3d_as_2d` beats PyTorch's float32 CPU ``conv3d`` for a ``kt x kh x kw`` kernel.
+#: PyTorch sends a CPU float32 ``conv3d`` of one clip to its slow im2col path (not oneDNN) when the
+#: kernel is not wider than 3 in both spatial directions and ``batch * channels * frames * height``
+#: is at most this (measured at the boundary: 4-14x slower just below it, benchmarks/README.md).
+SLOW_CONV3D_ELEMENTS = 20480
 
-    Measured (benchmarks/README.md): temporal kernels (``kt > 1``: PyTorch's im2col path) and
-    ``1 x kh x kw`` spatial ones gain 1.2-9x, the wide ``1x1x15`` gate 1.8x; ``1x1xk`` kernels up
-    to 7 wide and the vertical ``1xkx1`` ones are as fast or faster as ``conv3d``.
+
+def faster_as_2d(kernel: tuple[int, int, int], shape: tuple[int, ...]) -> bool:
+    """Whether :func:`conv3d_as_2d` beats PyTorch's float32 CPU ``conv3d`` for a ``kt x kh x kw``
+    kernel on an input of ``shape`` ``[B, C, T, H, W]``.
+
+    Measured (``benchmarks/bench_conv3d.py``, benchmarks/README.md): it does wherever PyTorch
+    takes its slow path (:data:`SLOW_CONV3D_ELEMENTS`: 2-14x), and on oneDNN's path for the
+    temporal ``kx1x1`` kernels (1.02-1.1x) and the horizontal ones wider than 7 (the ConvGRU's
+    ``1x1x15``: 1.5x); oneDNN is as fast or faster for the rest (the 3x3x3 heads: 1.1-3.7x).
     """
     kt, kh, kw = kernel
-    return kt > 1 or (kh > 1 and kw > 1) or (kh == 1 and kw > 7)
+    batch, channels, frames, height = shape[:4]
+    if batch == 1 and not (kh > 3 and kw > 3) and channels * frames * height <= SLOW_CONV3D_ELEMENTS:
+        return True
+    if kh == 1 and kw == 1:
+        return kt > 1
+    return kh == 1 and kw > 7
 
 
 def conv3d_as_2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int, int]) -> Tensor:
