@@ -94,7 +94,8 @@ class BiDAStereoNet(nn.Module):
                 disparity = resize_flow(upsampled, size, size[0] / upsampled.shape[-2])
                 state = resize(state, size)
             upsampled, state = self._run_scale(scale, count, disparity, state, frames, predictions, full_size)
-            state_coarsest = state if index == 0 else state_coarsest
+            if index == 0:
+                state_coarsest = state  # what a carrying caller starts the next window from
         return CascadeOutput(upsampled[:, :1], tuple(predictions or ()), state_coarsest)
 
     def _run_scale(

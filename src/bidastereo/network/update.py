@@ -93,8 +93,8 @@ class DisparityHead3D(nn.Module):
     """GRU state ``[b, C, T, h, w]`` -> disparity update ``[b, 2, T, h, w]`` (3x3x3 convolutions).
 
     ``factored``: the first convolution as a 1x3x3 one then a 3x1x1 one (``conv1``,
-    ``conv1_time``; no nonlinearity between, so the same receptive field at about a third of
-    the arithmetic for equal widths).
+    ``conv1_time``; no nonlinearity between: the same receptive field at 12/27 of the
+    arithmetic for equal widths).
     """
 
     def __init__(self, input_dim: int, hidden_dim: int, factored: bool = False) -> None:
