@@ -14,7 +14,12 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def test_every_example_is_tested():
-    assert sorted(path.name for path in EXAMPLES.glob("*.py")) == sorted(EXPECTED)
+    assert sorted(path.name for path in EXAMPLES.glob("*.py")) == sorted([*EXPECTED, *TESTED_ELSEWHERE])
+
+
+#: Examples that need what another module builds, and are run there: onnx_window.py needs an
+#: exported graph (minutes to export), which tests/test_export.py has.
+TESTED_ELSEWHERE = {"onnx_window.py": "tests/test_export.py"}
 
 
 EXPECTED = {

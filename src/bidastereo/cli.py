@@ -9,7 +9,8 @@
 * ``demo``: the quick-start synthetic clip, predicted with ``bidastereo-compact``, scored and pictured (offline);
 * ``synth``: a procedural stereo clip with exact ground truth;
 * ``train``: train or fine-tune the stereo network in a run folder (resumable).
-* ``rectify``: rectify stereo frames with a calibration file (``docs/calibration.md``).
+* ``rectify``: rectify stereo frames with a calibration file (``docs/calibration.md``);
+* ``export-onnx``: one window of a checkpoint's stereo network as an ONNX graph (``docs/export.md``).
 
 Every option and input is checked before the model is built, and a bad one ends the command
 with one line ``bidastereo: error: <message>`` on stderr and exit status 2 (no traceback);
@@ -32,6 +33,7 @@ from typing import get_args
 import torch
 
 from . import __version__
+from .engines import ENGINES
 from .errors import BiDAStereoError, InputError, OutputExistsError
 from .evaluation import (
     FORMAT_SUFFIXES,
@@ -164,6 +166,7 @@ def network_options(arguments: argparse.Namespace) -> NetworkSettings:
         precision=arguments.precision,
         device=arguments.device,
         lookahead=arguments.lookahead,
+        engine=arguments.engine,
     )
 
 
@@ -341,6 +344,31 @@ def convert_weights(arguments: argparse.Namespace) -> int:
     destination = Path(arguments.destination)
     convert_checkpoint(arguments.source, destination, overwrite=arguments.overwrite)
     print(f"wrote '{destination}'")
+    return 0
+
+
+# --------------------------------------------------------------------------------- export-onnx
+def export_onnx_command(arguments: argparse.Namespace) -> int:
+    """``bidastereo export-onnx``: one window of a checkpoint's stereo network as an ONNX graph."""
+    from .export import export_onnx
+    from .model import StereoVideoModel
+
+    destination = Path(arguments.destination)
+    check_output_path(destination, overwrite=arguments.overwrite)
+    height, width = arguments.size
+    model = StereoVideoModel.from_pretrained(arguments.checkpoint, device="cpu")
+    exported = export_onnx(
+        model, destination, frames=arguments.frames, height=height, width=width, iters=arguments.iters,
+        opset=arguments.opset, dynamic=not arguments.static, overwrite=arguments.overwrite,
+    )  # fmt: skip
+    metadata = exported.metadata
+    padded = "x".join(str(side) for side in metadata["padded_size"])
+    axes = "dynamic" if metadata["dynamic_frames"] and metadata["dynamic_size"] else "static"
+    print(
+        f"wrote '{destination}': {exported.bytes / 1e6:.1f} MB, {metadata['iters']} iterations, traced on "
+        f"{metadata['frames']} frames padded to {padded}, {axes} axes (windows of >= {metadata['min_frames']} "
+        f"frames), opset {metadata['opset']}, in {exported.seconds:.0f} s"
+    )
     return 0
 
 
@@ -652,7 +680,7 @@ def positive_integer(text: str) -> int:
 
 # --------------------------------------------------------------------------------- parser and main
 def build_parser() -> argparse.ArgumentParser:
-    """The ``bidastereo`` argument parser with its eight commands (the module's docstring lists them)."""
+    """The ``bidastereo`` argument parser with its nine commands (the module's docstring lists them)."""
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="diagnostics on stderr (-vv: more)")
     parser = argparse.ArgumentParser(
@@ -676,7 +704,26 @@ def build_parser() -> argparse.ArgumentParser:
     add_synth_arguments(commands.add_parser("synth", parents=[common], help="a synthetic stereo clip with ground truth"))
     add_train_arguments(commands.add_parser("train", parents=[common], help="train or fine-tune the stereo network"))
     add_rectify_arguments(commands.add_parser("rectify", parents=[common], help="rectify frames with a calibration"))
+    add_export_arguments(commands.add_parser("export-onnx", parents=[common], help="one network window as ONNX"))
     return parser
+
+
+def add_export_arguments(run: argparse.ArgumentParser) -> None:
+    """The options of ``export-onnx``."""
+    run.add_argument("checkpoint", metavar="CHECKPOINT", help=f"weights file or name ({', '.join(list_pretrained())})")
+    run.add_argument("destination", metavar="OUT", help="output .onnx file")
+    run.add_argument("--frames", type=positive_integer, default=10, help="frames of the traced window (>= 3; default 10)")
+    run.add_argument(
+        "--size", type=frame_size, default=(256, 320), metavar="HxW",
+        help="frame size the graph is traced at, before padding (default 256x320)",
+    )
+    run.add_argument(
+        "--iters", type=even_iterations, help="refinement iterations in the graph (default: the checkpoint's, else 20)"
+    )
+    run.add_argument("--opset", type=positive_integer, default=18, help="ONNX opset (>= 16; default 18)")
+    run.add_argument("--static", action="store_true", help="fix the window length and the size to the traced ones")
+    run.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    run.set_defaults(command=export_onnx_command)
 
 
 def add_rectification_options(run: argparse.ArgumentParser, *, required: bool = False) -> None:
@@ -761,12 +808,17 @@ def add_prediction_options(run: argparse.ArgumentParser) -> None:
     run.add_argument("--schedule", choices=("stream", "official", "online"), help=f"default: {recommended} stream")
     run.add_argument(
         "--lookahead", type=non_negative_integer,
-        help="online schedule: frames a frame waits for before its disparity is final (default 0, causal)",
+        help="online schedule: frames a frame waits for before its disparity is final (default 1; 0: causal)",
     )
     run.add_argument(
         "--flow", choices=registered_flow_backends(), help="default: the checkpoint's (raft for the authors')"
     )
     run.add_argument("--device", help="cpu, cuda, cuda:1, mps (default: CUDA, else MPS, else CPU)")
+    run.add_argument(
+        "--engine", choices=ENGINES, default="pytorch",
+        help="what runs the stereo network: pytorch (default) or onnxruntime (CPU, fp32; the [onnx] extra; the "
+        "network is exported to ONNX once per --iters, into the cache folder: docs/export.md)",
+    )
     run.add_argument(
         "--precision", choices=INFERENCE_PRECISIONS, default="fp32",
         help="fp32 (exact, default), bf16 (CPU, CUDA: 2.1x the frames/s of fp32 measured on an AMD EPYC with "

@@ -126,6 +126,7 @@ class NetworkSettings:
     precision: str = "fp32"
     device: str | None = None  # None: CUDA, else MPS, else the CPU
     lookahead: int | None = None  # the "online" schedule's only (None there: 0)
+    engine: str = "pytorch"  # or "onnxruntime" (bidastereo.engines)
 
 
 @dataclass(frozen=True)
@@ -350,7 +351,9 @@ def network_settings(network: NetworkSettings, trained: TrainedMetadata | None) 
         "schedule": schedule.name,
         "flow": network.flow or (trained.flow if trained is not None else "raft"),
         "precision": network.precision,
-    } | ({"lookahead": schedule.lookahead} if schedule.name == "online" else {})  # earlier runs recorded none
+    } | ({"lookahead": schedule.lookahead} if schedule.name == "online" else {}) | (  # earlier runs recorded neither
+        {"engine": network.engine} if network.engine != "pytorch" else {}
+    )
 
 
 def run_settings(
@@ -377,7 +380,7 @@ def run_settings(
         "baseline": options.baseline,
         "viz_max": options.viz_max,
         "rectification": _rectification_record(job),
-    } | {key: network[key] for key in ("lookahead",) if key in network} | dict(extra or {})
+    } | {key: network[key] for key in ("lookahead", "engine") if key in network} | dict(extra or {})
 
 
 def _rectification_record(job: PredictionJob) -> dict[str, object] | None:
@@ -465,7 +468,8 @@ def _rectification_stage(job: PredictionJob, reader: StereoReader) -> tuple[Ster
 def load_model(prepared: PreparedPrediction, *, progress: bool = False) -> StereoVideoModel:
     """The model of a prepared job (its checkpoint, flow backend and device)."""
     return StereoVideoModel.from_pretrained(
-        prepared.checkpoint, flow=prepared.settings["flow"], device=prepared.job.network.device, progress=progress
+        prepared.checkpoint, flow=prepared.settings["flow"], device=prepared.job.network.device, progress=progress,
+        engine=prepared.job.network.engine,
     )
 
 

@@ -267,7 +267,9 @@ def run_live(job: LiveJob, model: StereoVideoModel | None = None) -> LiveReport:
         torch.set_num_threads(job.threads)
     try:
         if model is None:
-            model = StereoVideoModel.from_pretrained(checkpoint, flow=settings["flow"], device=network.device)
+            model = StereoVideoModel.from_pretrained(
+                checkpoint, flow=settings["flow"], device=network.device, engine=network.engine
+            )
         live = model.online(
             lookahead=settings["lookahead"], window=settings["window"], iters=settings["iters"],
             carry_state=settings["carry_state"], precision=settings["precision"],

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from .config import BiDAStereoConfig
+from .engines import OnnxRuntimeEngine, make_engine
 from .errors import CheckpointError, InputError
 from .flow import FlowBackend, create_flow_backend
 from .hub import resolve_checkpoint
@@ -151,6 +152,7 @@ class StereoVideoModel:
         device: torch.device | str | None = None,
         recommended: Mapping[str, object] | None = None,
         metadata: Mapping[str, object] | None = None,
+        engine: str | OnnxRuntimeEngine = "pytorch",
     ) -> None:
         problems = recommended_problems(recommended or {})
         if problems:
@@ -161,6 +163,8 @@ class StereoVideoModel:
         self.network = network.to(self.device).eval()
         self.raft = raft.to(self.device).eval() if raft is not None else None
         self.flow = self._flow_backend(flow)
+        self._engine = make_engine(engine, self.network, self.device)
+        self.engine: str = "pytorch" if self._engine is None else self._engine.name  # what runs the windows
 
     @property
     def config(self) -> BiDAStereoConfig:
@@ -176,12 +180,13 @@ class StereoVideoModel:
         flow: str | FlowBackend = "raft",
         device: torch.device | str | None = None,
         source: str = "state dict",
+        engine: str = "pytorch",
     ) -> StereoVideoModel:
         """Build the networks for ``config`` and load ``state`` (authors' key layout) strictly."""
         config = config or BiDAStereoConfig()
         network, raft = BiDAStereoNet(config), RAFT(config.raft)
         load_into({"raft": raft, "stereo": network}, state, source)
-        return cls(network, raft, flow=flow, device=device)
+        return cls(network, raft, flow=flow, device=device, engine=engine)
 
     @classmethod
     def from_pretrained(
@@ -192,6 +197,7 @@ class StereoVideoModel:
         device: torch.device | str | None = None,
         config: BiDAStereoConfig | None = None,
         progress: bool = False,
+        engine: str = "pytorch",
     ) -> StereoVideoModel:
         """Load a checkpoint file (``.pth``, ``.pt``, ``.safetensors``) or a registered name.
 
@@ -204,6 +210,11 @@ class StereoVideoModel:
         flow backend (the default of ``flow``), its recommended settings and its metadata, and
         has no RAFT. Any other checkpoint is the authors' layout: ``config`` defaults to
         ``BiDAStereoConfig()`` and ``flow`` to ``"raft"``.
+
+        ``engine``: what runs each window's stereo network: ``"pytorch"`` (default) or
+        ``"onnxruntime"`` (the ``[onnx]`` extra; CPU, fp32): the network is exported to ONNX once
+        per number of iterations, into the cache folder, and onnxruntime runs the windows of
+        every schedule; the flow stays in PyTorch or OpenCV (:mod:`bidastereo.engines`, docs/export.md).
         """
         built: dict[tuple[BiDAStereoConfig, bool], tuple[BiDAStereoNet, RAFT | None]] = {}
         loaded: tuple[BiDAStereoNet, RAFT | None, TrainedMetadata | None] | None = None  # the file last loaded
@@ -234,7 +245,7 @@ class StereoVideoModel:
             load(path)
         network, raft, trained = loaded
         if trained is None:
-            return cls(network, raft, flow="raft" if flow is None else flow, device=device)
+            return cls(network, raft, flow="raft" if flow is None else flow, device=device, engine=engine)
         return cls(
             network,
             raft,
@@ -242,6 +253,7 @@ class StereoVideoModel:
             device=device,
             recommended=trained.recommended,
             metadata=trained.metadata,
+            engine=engine,
         )
 
     def _flow_backend(self, flow: str | FlowBackend) -> FlowBackend:
@@ -377,7 +389,8 @@ class StereoVideoModel:
         * ``schedule``: ``"stream"`` (overlapping windows, shared work; the default),
           ``"official"`` (the authors' windowing exactly, ``window`` being their ``kernel_size``) or
           ``"online"`` (a window ending at every frame, as :meth:`online` runs it).
-        * ``lookahead``: ``"online"`` only: frames a frame waits for (default 0, causal).
+        * ``lookahead``: ``"online"`` only: frames a frame waits for (default 1; 0 is causal).
+          ``"online"``'s ``window`` defaults to 5, not the checkpoint's (docs/streaming.md measures both).
         * ``flow``: a backend name or instance for this call (default: the model's).
         * ``precision``: ``"fp32"`` (the exact function, default), ``"bf16"`` (CPU and CUDA; 2.1x
           the frames/s of fp32 measured on an AMD EPYC with AVX-512 BF16 and no AMX, a gain that
@@ -423,12 +436,12 @@ class StereoVideoModel:
         """A live stream: ``push(left, right)`` one pair at a time, each returning the
         ``(index, disparity)`` that became final with it; ``close()`` returns the rest.
 
-        Frame ``t``'s disparity comes back from the push of frame ``t + lookahead`` (``0``, the
-        default: from its own push, the causal case); a push costs one encoder pass, one flow
-        pair and the refinement of the window of ``window`` frames ending at the new frame
-        (docs/streaming.md). The other settings are :meth:`predict`'s; those left ``None`` take
-        the checkpoint's recommendation where it applies to this schedule (``iters``,
-        ``window``), else the defaults. Settings are checked here, frames as they are pushed.
+        Frame ``t``'s disparity comes back from the push of frame ``t + lookahead`` (default 1:
+        from the next push; ``0``: from its own push, the causal case); a push costs one encoder
+        pass, one flow pair and the refinement of the window of ``window`` frames (default 5)
+        ending at the new frame (docs/streaming.md measured both defaults). The other settings
+        are :meth:`predict`'s; those left ``None`` take the checkpoint's recommendation where it
+        applies to this schedule (``iters``), else the defaults. Settings are checked here, frames as they are pushed.
         """
         plan, options, backend = self._settings(
             iters, window, None, carry_state, "online", flow, precision, allow_tf32, lookahead
@@ -455,11 +468,15 @@ class StereoVideoModel:
             lookahead=lookahead,
         )
         iters, plan, carry_state = check_settings(**chosen)
+        if self._engine is not None and precision == "auto":
+            precision = "fp32"  # the graph's only precision
         precision = resolve_precision(precision, self.device)
         check_precision(precision, self.device)
+        if self._engine is not None and precision != "fp32":
+            raise InputError(f"engine={self.engine!r} runs the fp32 graph; precision {precision!r} needs engine='pytorch'")
         options = WindowOptions(
             iters, share_between_windows=plan.name != "official", carry_state=carry_state, precision=precision,
-            allow_tf32=bool(allow_tf32),
+            allow_tf32=bool(allow_tf32), engine=self._engine,
         )
         backend = self.flow if flow is None else self._flow_backend(flow)
         return plan, options, backend

@@ -19,9 +19,15 @@ DEFAULT_SETTINGS: Mapping[str, object] = {
     "iters": 20, "window": 20, "overlap": None, "carry_state": False, "schedule": "stream",
 }
 
-#: The ``"online"`` schedule's lookahead when a call gives none: 0, causal, each frame's output
-#: from the push that brought it (docs/streaming.md measures what larger ones are worth).
-DEFAULT_LOOKAHEAD = 0
+#: The ``"online"`` schedule's lookahead when a call gives none: 1, each frame's output from the
+#: next push. Measured (docs/streaming.md), ``bidastereo-compact`` on the unseen family: against
+#: the offline ``"stream"`` schedule, causal (0) costs 12% in EPE and 39% in TEPE, 1 costs 10% and
+#: 4%, 2 costs 4% and gains 7%.
+DEFAULT_LOOKAHEAD = 1
+#: The ``"online"`` schedule's window when a call gives none (a checkpoint's recommended window is
+#: the offline schedules'): 5 frames measured as good as 10 online (EPE and TEPE within 2%) at 1.7x
+#: the frames/s, since every push refines a whole window (docs/streaming.md).
+DEFAULT_ONLINE_WINDOW = 5
 
 
 def resolve_settings(
@@ -40,7 +46,8 @@ def resolve_settings(
     caller's own ``window`` or ``schedule`` never meets an error about a value they did not give:
     the recommended ``overlap`` only with ``"stream"`` and when it is smaller than the window;
     ``carry_state=True`` only with ``"stream"``; the recommended ``window`` with ``"official"``
-    only when it is even (the authors' ``kernel_size``). ``lookahead`` is in the result only
+    only when it is even (the authors' ``kernel_size``); ``"online"`` takes :data:`DEFAULT_ONLINE_WINDOW`
+    (a recommended window is the offline schedules'). ``lookahead`` is in the result only
     when given or with ``"online"`` (default :data:`DEFAULT_LOOKAHEAD`; checkpoints recommend
     none). Values are not validated here.
     """
@@ -55,7 +62,9 @@ def resolve_settings(
         return isinstance(value, int) and not isinstance(value, bool)
 
     schedule = chosen("schedule", schedule)
-    if window is None:
+    if window is None and schedule == "online":
+        window = DEFAULT_ONLINE_WINDOW
+    elif window is None:
         window = chosen("window", None)
         if schedule == "official" and is_integer(window) and (window < 2 or window % 2):
             window = DEFAULT_SETTINGS["window"]

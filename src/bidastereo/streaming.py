@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .engines import OnnxRuntimeEngine
 from .flow.base import FlowBackend, check_flow_output
 from .network import BiDAStereoNet
 from .ops import Padding, owned
@@ -32,6 +33,7 @@ class WindowOptions:
     precision: str = "fp32"  # arithmetic of the networks (bidastereo.precision); outputs are float32
     allow_tf32: bool = False  # fp32 on CUDA: let cuDNN and cuBLAS use TF32 (not the exact function)
     frames_per_batch: int = 8  # frames encoded together by the feature network
+    engine: OnnxRuntimeEngine | None = None  # runs each window's network instead of PyTorch (bidastereo.engines)
 
 
 #: ``(first frame of a window, {frame: motion state [1, state, h16, w16]})``: the states a window starts from.
@@ -89,22 +91,56 @@ class _WindowRunner:
             self.features.clear()
             self.flows.clear()
             self.flow.reset()
+        graph = self._graph(frames)
         with arithmetic(self.options.precision, self.device, allow_tf32=self.options.allow_tf32):
-            self._encode([f for f in dict.fromkeys(frames) if f not in self.features])
+            if graph is None:  # the exported graph encodes its frames itself
+                self._encode([f for f in dict.fromkeys(frames) if f not in self.features])
             forward, backward = self._pair_flows(frames)
             if not refine:
                 return None
-            left = torch.cat([self.features[f][0] for f in frames])
-            right = torch.cat([self.features[f][1] for f in frames])
-            initial_state = self._initial_state(frames, left.shape[-2:])
-            output = self.network.refine(
-                left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state
-            )
+            if graph is not None:
+                disparity, states = self._run_graph(graph, frames, forward, backward)
+            else:
+                left = torch.cat([self.features[f][0] for f in frames])
+                right = torch.cat([self.features[f][1] for f in frames])
+                carried = self._carried_states(frames)
+                initial_state = None
+                if carried:
+                    fresh = self.network.initial_motion_state(1, *self._state_size(left.shape[-2:]))
+                    initial_state = torch.cat([carried.get(f, fresh) for f in frames])
+                output = self.network.refine(
+                    left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state
+                )
+                disparity, states = output.disparity_flow[:, 0].abs(), output.motion_state_1_16
         if self.options.carry_state:
             for position, frame in enumerate(frames):
-                self.states[frame] = output.motion_state_1_16[position : position + 1]
-        disparity = self.padding.crop(output.disparity_flow[:, 0]).abs()
-        return disparity.to("cpu", torch.float32)
+                self.states[frame] = states[position : position + 1]
+        return self.padding.crop(disparity).to("cpu", torch.float32)
+
+    def _graph(self, frames: tuple[int, ...]):
+        """The engine's window graph when it runs this window, else ``None`` (PyTorch runs it)."""
+        engine = self.options.engine
+        if engine is None:
+            return None
+        graph = engine.window(self.options.iters)
+        return graph if graph.accepts(len(frames), *self.images[frames[0]][0].shape[-2:]) else None
+
+    def _run_graph(self, graph, frames: tuple[int, ...], forward: Tensor, backward: Tensor) -> tuple[Tensor, Tensor]:
+        """The window through the exported graph: padded disparity ``[T, H, W]`` and motion states."""
+        left = torch.stack([self.images[f][0] for f in frames])
+        right = torch.stack([self.images[f][1] for f in frames])
+        height, width = self._state_size((left.shape[-2] // 4, left.shape[-1] // 4))
+        zeros = torch.zeros(1, self.network.config.stereo.motion_state_dim, height, width)
+        carried = self._carried_states(frames)
+        state = torch.cat([carried.get(f, zeros).to("cpu") for f in frames])
+        mask = torch.tensor([float(f in carried) for f in frames])
+        disparity, states = graph(left, right, forward, backward, state, mask)
+        return disparity, states.to(self.device)
+
+    def _state_size(self, quarter: torch.Size | tuple[int, int]) -> tuple[int, int]:
+        """The coarsest scale's size for features of ``quarter`` (1/4 resolution)."""
+        pool = self.network.config.stereo.scales[0] // 4
+        return quarter[0] // pool, quarter[1] // pool
 
     def _encode(self, frames: list[int]) -> None:
         batch = self.options.frames_per_batch
@@ -131,20 +167,16 @@ class _WindowRunner:
             return empty, empty
         return (torch.cat([self.flows[k][0] for k in keys]), torch.cat([self.flows[k][1] for k in keys]))
 
-    def _initial_state(self, frames: tuple[int, ...], size: torch.Size) -> Tensor | None:
-        """Carried states for the frames that have one, the learned initial state for the rest."""
+    def _carried_states(self, frames: tuple[int, ...]) -> dict[int, Tensor]:
+        """``{frame: carried motion state}`` for the window's frames that have one (none without ``carry_state``)."""
         if not self.options.carry_state:
-            return None
+            return {}
         for frame, state in self.motion_states.pop(frames[0], {}).items():
             self.states[frame] = state.to(self.device)
         carried = {f: self.states[f] for f in dict.fromkeys(frames) if f in self.states}
-        if not carried:
-            return None
-        if self.on_motion_states is not None:
+        if carried and self.on_motion_states is not None:
             self.on_motion_states(frames[0], carried)
-        height, width = size[0] // 4, size[1] // 4
-        fresh = self.network.initial_motion_state(1, height, width)
-        return torch.cat([self.states.get(f, fresh) for f in frames])
+        return carried
 
 
 def run_schedule(

@@ -206,12 +206,28 @@ FAST_RECIPE = Recipe(
     scene={**COMPACT_GENERAL_RECIPE.scene, "curved": 0.2},
     augment=COMPACT_GENERAL_RECIPE.augment,
 )
+#: The fast model's second stretch: a warm restart from the first stretch's committed weights
+#: (``weights/fast-step450.safetensors``) with its own one-cycle schedule, on the same data and
+#: crops with fresh clips (seeds from 910,000), at a lower peak learning rate.
+#: ``bidastereo train runs/fast-2 --recipe fast-2`` (docs/training.md).
+FAST_2_RECIPE = replace(
+    FAST_RECIPE, steps=1000, learning_rate=3e-4, seed=910_000, init="weights/fast-step450.safetensors",
+)
+#: The fast model's third stretch: from the second stretch's committed weights
+#: (``weights/fast-2-step1000.safetensors``) on larger crops (160x224, 1.75x the pixels) with
+#: disparities up to 72 px (the real demo's reach about 40 px at 640 wide by SGBM; closer objects
+#: reach more), fresh clips (seeds from 920,000). ``bidastereo train runs/fast-3 --recipe fast-3``.
+FAST_3_RECIPE = replace(
+    FAST_2_RECIPE, steps=200, height=160, width=224, learning_rate=2e-4, seed=920_000,
+    init="weights/fast-2-step1000.safetensors", scene={**FAST_2_RECIPE.scene, "disparity_range": (1.0, 72.0)},
+)
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
     "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
     "compact-general-stream": COMPACT_GENERAL_STREAM_RECIPE,
     "compact-general-stream-2": COMPACT_GENERAL_STREAM_2_RECIPE,
-    "compact-general-stream-3": COMPACT_GENERAL_STREAM_3_RECIPE, "fast": FAST_RECIPE, "default": Recipe(),
+    "compact-general-stream-3": COMPACT_GENERAL_STREAM_3_RECIPE, "fast": FAST_RECIPE,
+    "fast-2": FAST_2_RECIPE, "fast-3": FAST_3_RECIPE, "default": Recipe(),
 }
 
 

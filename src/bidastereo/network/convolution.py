@@ -45,6 +45,8 @@ class Conv3d(nn.Conv3d):
     :func:`faster_as_2d`, and under bf16 autocast without bf16 arithmetic on rounded operands."""
 
     def _conv_forward(self, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        if torch.compiler.is_exporting():
+            return super()._conv_forward(input, weight, bias)  # a graph for another engine: one 3D convolution
         plain = self.padding_mode != "zeros" or self.groups != 1 or set(self.stride + self.dilation) != {1} or input.dim() != 5
         if emulates_bf16(input):
             x, w, b = _rounded(input, weight, bias)
