@@ -41,6 +41,7 @@ from .errors import CheckpointError, InputError, ReadError, ShapeError
 from .io.atomic import check_output_path, write_bytes_atomically
 from .network import BiDAStereoNet
 from .ops import Padding
+from .settings import check_settings, resolve_settings
 
 if TYPE_CHECKING:  # the model module imports this package's engines, which import this module lazily
     from .model import StereoVideoModel
@@ -133,8 +134,6 @@ def export_onnx(
     Written atomically; an existing file is kept unless ``overwrite``. It takes minutes: the
     iterations are unrolled into the graph.
     """
-    from .settings import check_settings, resolve_settings
-
     iters = check_settings(**resolve_settings(model.recommended, iters=iters))[0]
     for name, value in (("frames", frames), ("height", height), ("width", width), ("opset", opset)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
