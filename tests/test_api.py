@@ -27,7 +27,7 @@ def test_public_api_surface():
     ])
     for name in bidastereo.__all__:
         assert getattr(bidastereo, name) is not None
-    assert bidastereo.list_pretrained() == ["bidastereo-compact", "bidastereo-sf", "bidastereo-sf-dr"]
+    assert bidastereo.list_pretrained() == ["bidastereo-compact", "bidastereo-fast", "bidastereo-sf", "bidastereo-sf-dr"]
 
 
 def test_errors_are_also_builtin_exceptions():

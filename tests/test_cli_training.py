@@ -38,12 +38,14 @@ def test_train_then_predict_with_the_exported_weights(tmp_path, capsys):
     arguments = [
         "train", str(tmp_path / "run"), "--config", str(config), "--steps", "3", "--frames", "2", "--size", "64x64",
         "--iters", "2", "--precision", "fp32", "--validate-every", "3", "--no-progress", "--export", str(out),
+        "--temporal-weight", "0.5", "--edge-weight", "1",
     ]
     assert cli.main(arguments) == 0
     assert "step 3 of 3" in capsys.readouterr().out
     metadata = read_trained_metadata(out)
     assert metadata.flow == "dis" and metadata.recommended["iters"] == 2
     assert metadata.metadata["steps_done"] == 3 and metadata.metadata["recipe"]["steps"] == 3
+    assert metadata.metadata["recipe"]["temporal_weight"] == 0.5 and metadata.metadata["recipe"]["edge_weight"] == 1
     # Running it again finds the run complete: nothing more is trained; the export is refused, not replaced.
     assert cli.main(arguments) == 2
     assert "exists" in capsys.readouterr().err
@@ -66,6 +68,7 @@ def test_train_defaults_are_the_shipped_recipe():
         (["--size", "60x64"], "multiples of 32"),
         (["--precision", "fp16"], "fp16"),
         (["--data", "/nonexistent/folder"], "no sequence folders"),
+        (["--temporal-weight", "-1"], "expected a number >= 0"),
     ],
 )
 def test_train_bad_options_fail_before_any_step(tmp_path, capsys, extra, message):

@@ -115,10 +115,10 @@ def _assert_nothing_left(folder: Path) -> None:
 
 
 def test_registry_metadata() -> None:
-    assert list_pretrained() == ["bidastereo-compact", "bidastereo-sf", "bidastereo-sf-dr"]
+    assert list_pretrained() == ["bidastereo-compact", "bidastereo-fast", "bidastereo-sf", "bidastereo-sf-dr"]
     for key, entry in PRETRAINED.items():
         assert entry.name == key
-        if entry.packaged is not None:  # bidastereo-compact: tested in test_trained_checkpoint.py
+        if entry.packaged is not None:  # tested in test_trained_checkpoint.py and test_packaged_models.py
             continue
         assert urlparse(entry.url).scheme == "https"
         assert entry.url.startswith(RELEASE)

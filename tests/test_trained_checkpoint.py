@@ -308,13 +308,20 @@ def test_bad_settings_of_a_trained_model_are_still_rejected(loaded):
 
 
 # --------------------------------------------------------------------------------- the packaged entry
-def test_the_registry_entry_of_the_compact_model():
-    entry = hub.PRETRAINED["bidastereo-compact"]
-    assert "bidastereo-compact" in hub.list_pretrained()
-    assert entry.url is None and entry.packaged == entry.filename == "bidastereo-compact.safetensors"
-    state = BiDAStereoNet(BiDAStereoConfig.compact()).state_dict()
+@pytest.mark.parametrize(
+    "name, config, phrase",
+    [
+        ("bidastereo-compact", BiDAStereoConfig.compact(), "compact model trained by this library"),
+        ("bidastereo-fast", BiDAStereoConfig.fast(), "fast model trained by this library"),
+    ],
+)
+def test_the_registry_entries_of_the_packaged_models(name, config, phrase):
+    entry = hub.PRETRAINED[name]
+    assert name in hub.list_pretrained()
+    assert entry.url is None and entry.packaged == entry.filename == f"{name}.safetensors"
+    state = BiDAStereoNet(config).state_dict()
     assert entry.num_parameters == sum(value.numel() for value in state.values())
-    for words in ("compact model trained by this library", "synthetic", "DIS"):
+    for words in (phrase, "synthetic", "DIS"):
         assert words in entry.description
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from model_helpers import tiny_config
 
-from bidastereo.errors import CheckpointError, InputError
+from bidastereo.errors import CheckpointError, InputError, ShapeError
 from bidastereo.network import BiDAStereoNet
 from bidastereo.synthetic import SceneOptions, generate_clip
 from bidastereo.training import (
@@ -48,6 +48,37 @@ def test_sequence_loss_ignores_unsupervised_pixels():
     valid = torch.tensor([[[True, False], [False, False]]])
     prediction = torch.tensor([[[[-1.0, -100.0], [-100.0, -100.0]]]])
     assert sequence_loss([prediction], target, valid) == pytest.approx(1.0)
+
+
+def test_temporal_loss_is_zero_for_a_steady_error_and_counts_flicker():
+    """The temporal term sees only an error that changes between frames: a constant 1 px offset
+    adds nothing, an offset alternating 0, 1, 0 adds 1 px per pair (times the weight)."""
+    target = torch.arange(6.0).repeat_interleave(4).reshape(6, 2, 2)  # 2 clips of 3 frames, moving
+    valid = torch.ones(6, 2, 2, dtype=torch.bool)
+    steady = -(target + 1.0).unsqueeze(1)
+    plain = sequence_loss([steady], target, valid)
+    assert sequence_loss([steady], target, valid, frames=3, temporal_weight=2.0) == pytest.approx(float(plain))
+    flicker = -(target + torch.tensor([0.0, 1.0, 0.0]).repeat(2).reshape(6, 1, 1)).unsqueeze(1)
+    per_frame = float(sequence_loss([flicker], target, valid))
+    assert per_frame == pytest.approx(1 / 3)
+    assert sequence_loss([flicker], target, valid, frames=3, temporal_weight=2.0) == pytest.approx(per_frame + 2.0)
+
+
+def test_temporal_loss_skips_pairs_with_an_unsupervised_frame_and_needs_whole_clips():
+    target = torch.zeros(2, 1, 2)
+    valid = torch.tensor([[[True, True]], [[True, False]]])
+    prediction = torch.tensor([[[[0.0, 0.0]]], [[[-1.0, -50.0]]]])  # frame 1 is 1 px off, 50 where unsupervised
+    loss = sequence_loss([prediction], target, valid, frames=2, temporal_weight=1.0)
+    assert loss == pytest.approx(1 / 3 + 1.0)  # per-frame: 1 px over 3 pixels; temporal: the one valid pair
+    # Unsupervised ground truth is any finite number (nan_to_num of -inf and inf): no overflow leaks in.
+    big = torch.finfo(torch.float32).max
+    extreme = torch.tensor([[[-big, 0.0]], [[big, 0.0]]])
+    supervised = torch.tensor([[[False, True]], [[False, True]]])
+    assert sequence_loss([torch.zeros(2, 1, 1, 2)], extreme, supervised, frames=2, temporal_weight=1.0) == 0.0
+    with pytest.raises(ShapeError, match="whole clips of 3"):
+        sequence_loss([prediction], target, valid, frames=3, temporal_weight=1.0)
+    with pytest.raises(InputError, match="temporal_weight"):
+        Recipe(temporal_weight=-1.0)
 
 
 class _FixedData:

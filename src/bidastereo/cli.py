@@ -542,6 +542,7 @@ def synth(arguments: argparse.Namespace) -> int:
 RECIPE_OPTIONS = (
     "config", "steps", "batch_size", "frames", "iters", "learning_rate", "precision", "stream_training",
     "overlap", "seed", "data", "data_format", "init", "flow", "validate_every", "checkpoint_every",
+    "edge_weight", "temporal_weight",
 )
 
 
@@ -607,8 +608,10 @@ def add_train_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("run", metavar="RUN", help="run folder: checkpoint.pt, train.log, recipe.json; resumed if present")
     run.add_argument("--recipe", choices=tuple(RECIPES), default="compact",
                      help="starting recipe: compact (0.2.0's bidastereo-compact from scratch, default), compact-general "
-                     "(fine-tuning those weights on data built to generalize), compact-stream (stream training from a "
-                     "finished compact run; not part of a shipped model) or default (Recipe())")
+                     "(fine-tuning those weights on data built to generalize), compact-general-stream[-2|-3] (the shipped "
+                     "compact model's stream-training stretches), compact-stream (stream training from a finished compact "
+                     "run; not part of a shipped model), fast and fast-2 to fast-4 (the fast model's stretches, "
+                     "docs/training.md) or default (Recipe())")
     run.add_argument("--config", help="compact, official, or a JSON file of BiDAStereoConfig.to_dict()")
     run.add_argument("--steps", type=positive_integer)
     run.add_argument("--batch-size", type=positive_integer)
@@ -620,6 +623,10 @@ def add_train_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--stream-training", action="store_true", default=None,
                      help="two windows per clip, the second carrying the first's motion state")
     run.add_argument("--overlap", type=positive_integer, help="frames the two windows share (stream training)")
+    run.add_argument("--edge-weight", type=non_negative_number,
+                     help="extra loss weight of the pixels within 2 px of a depth edge (0: none)")
+    run.add_argument("--temporal-weight", type=non_negative_number,
+                     help="weight of the temporal loss, the paper's TEPE as a loss (0: none)")
     run.add_argument("--seed", type=int)
     run.add_argument("--data", help="synthetic (default), or a folder of sequences with left/ right/ disparity/")
     run.add_argument("--data-format", choices=get_args(DisparityFormat), help="disparity files of --data")

@@ -1,7 +1,7 @@
 """The registry of pretrained checkpoints, and the download of the authors' into a local cache.
 
-``bidastereo-compact``, the compact model trained by this library, is *packaged*: its
-``.safetensors`` file ships inside the wheel (``bidastereo/pretrained/``, found with
+``bidastereo-compact`` and ``bidastereo-fast``, the models trained by this library, are
+*packaged*: their ``.safetensors`` files ship inside the wheel (``bidastereo/pretrained/``, found with
 :mod:`importlib.resources`) and is loaded without any network access.
 
 The authors' weights are published as GitHub release assets, not shipped in the wheel, so a
@@ -106,6 +106,18 @@ PRETRAINED: dict[str, PretrainedWeights] = {
             "(BiDAStereoConfig.compact(), no RAFT weights; runs with flow='dis'). Shipped in the package."
         ),
         num_parameters=1_743_856,  # BiDAStereoNet(BiDAStereoConfig.compact()): its whole state dict
+    ),
+    "bidastereo-fast": PretrainedWeights(
+        name="bidastereo-fast",
+        url=None,
+        filename="bidastereo-fast.safetensors",
+        packaged="bidastereo-fast.safetensors",
+        description=(
+            "The fast model trained by this library on synthetic stereo video with DIS optical flow "
+            "(BiDAStereoConfig.fast(): about a tenth of bidastereo-compact's arithmetic, less accurate; "
+            "no RAFT weights; runs with flow='dis'). Shipped in the package."
+        ),
+        num_parameters=540_896,  # BiDAStereoNet(BiDAStereoConfig.fast()): its whole state dict
     ),
     "bidastereo-sf": PretrainedWeights(
         name="bidastereo-sf",

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from .config import BiDAStereoConfig
-from .errors import CheckpointError, InputError
+from .errors import CheckpointError, InputError, ShapeError
 from .augmentation import AugmentOptions, augment_views, crop_clip, render_size
 from .flow import FlowBackend, create_flow_backend
 from .flow.base import check_flow_output
@@ -84,6 +84,7 @@ class Recipe:
     clip_grad: float = 1.0
     loss_gamma: float = 0.9
     edge_weight: float = 0.0  # extra loss weight of pixels within 2 px of a ground-truth disparity jump of > 1 px
+    temporal_weight: float = 0.0  # weight of the temporal term: L1 of the frame-to-frame change against the ground truth's
     max_disparity: float = 192.0  # ground truth above this (or non-finite) is not supervised
     flow: str = "dis"
     precision: str = "bf16"  # autocast type: "bf16" (CPU or CUDA), "fp16" (CUDA), "fp32"
@@ -116,8 +117,10 @@ class Recipe:
             raise InputError(f"stream training needs 1 <= overlap < frames, got overlap {self.overlap}")
         if self.data_format not in get_args(DisparityFormat):
             raise InputError(f"data_format must be one of {get_args(DisparityFormat)}, got {self.data_format!r}")
-        if not (isinstance(self.edge_weight, (int, float)) and 0 <= self.edge_weight < float("inf")):
-            raise InputError(f"edge_weight must be a finite number >= 0, got {self.edge_weight!r}")
+        for name in ("edge_weight", "temporal_weight"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0 <= value < float("inf")):
+                raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
         if not 0 < self.warmup < 1:
             raise InputError(f"warmup must be a fraction in (0, 1), got {self.warmup}")
         unknown = set(self.scene) - set(SceneOptions.__dataclass_fields__)
@@ -221,13 +224,22 @@ FAST_3_RECIPE = replace(
     FAST_2_RECIPE, steps=200, height=160, width=224, learning_rate=2e-4, seed=920_000,
     init="weights/fast-2-step1000.safetensors", scene={**FAST_2_RECIPE.scene, "disparity_range": (1.0, 72.0)},
 )
+#: The fast model's fourth stretch: from the third stretch's committed weights
+#: (``weights/fast-3-step200.safetensors``) on its data and crops (160x224, disparities up to
+#: 72 px), fresh clips (seeds from 930,000), with the temporal loss (``temporal_weight``: the
+#: paper's TEPE as a loss beside the per-frame one), since flicker is where the model trails most.
+#: ``bidastereo train runs/fast-4 --recipe fast-4`` (docs/training.md).
+FAST_4_RECIPE = replace(
+    FAST_3_RECIPE, steps=1800, learning_rate=2e-4, seed=930_000, init="weights/fast-3-step200.safetensors",
+    temporal_weight=1.0,
+)
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
     "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
     "compact-general-stream": COMPACT_GENERAL_STREAM_RECIPE,
     "compact-general-stream-2": COMPACT_GENERAL_STREAM_2_RECIPE,
     "compact-general-stream-3": COMPACT_GENERAL_STREAM_3_RECIPE, "fast": FAST_RECIPE,
-    "fast-2": FAST_2_RECIPE, "fast-3": FAST_3_RECIPE, "default": Recipe(),
+    "fast-2": FAST_2_RECIPE, "fast-3": FAST_3_RECIPE, "fast-4": FAST_4_RECIPE, "default": Recipe(),
 }
 
 
@@ -360,7 +372,14 @@ class _Crop:
 
 # ----------------------------------------------------------------------------- loss and forward
 def sequence_loss(
-    predictions: Sequence[Tensor], disparity: Tensor, valid: Tensor, gamma: float = 0.9, edge_weight: float = 0.0
+    predictions: Sequence[Tensor],
+    disparity: Tensor,
+    valid: Tensor,
+    gamma: float = 0.9,
+    edge_weight: float = 0.0,
+    *,
+    frames: int = 1,
+    temporal_weight: float = 0.0,
 ) -> Tensor:
     """The paper's loss: ``sum_i gamma ** (N - 1 - i) * mean |d_i - d_gt|`` over supervised pixels.
 
@@ -368,6 +387,12 @@ def sequence_loss(
     negation), ``disparity``/``valid`` ``[bT, H, W]``. ``edge_weight > 0`` weighs the pixels
     near depth edges (:func:`~bidastereo.metrics.edge_band` of the ground truth) by
     ``1 + edge_weight``: a weighted mean, so the loss keeps its scale.
+
+    ``temporal_weight > 0`` adds, for each prediction with the same ``gamma`` weight,
+    ``temporal_weight`` times the mean of ``|(d[t+1] - d[t]) - (d_gt[t+1] - d_gt[t])|`` over the
+    pixels supervised in both frames: the paper's TEPE as a loss, where the batch holds clips of
+    ``frames`` consecutive frames each. It penalises flicker, an error that changes from frame
+    to frame, which the per-frame term cannot tell from a steady one.
     """
     count = len(predictions)
     mask = valid.unsqueeze(1).float()
@@ -375,10 +400,25 @@ def sequence_loss(
         band = edge_band(torch.where(valid, disparity, torch.zeros_like(disparity)).detach()).to(mask.device)
         mask = mask * (1 + edge_weight * band.unsqueeze(1).float())
     total = mask.sum().clamp_min(1.0)
+    temporal = temporal_weight > 0 and frames > 1
+    if temporal:
+        if disparity.shape[0] % frames:
+            raise ShapeError(f"{disparity.shape[0]} frames are not whole clips of {frames}")
+        clips = torch.where(valid, disparity, torch.zeros_like(disparity)).unflatten(0, (-1, frames))  # finite differences
+        truth_change = clips[:, 1:] - clips[:, :-1]
+        clip_valid = valid.unflatten(0, (-1, frames))
+        pair_mask = (clip_valid[:, 1:] & clip_valid[:, :-1]).float()
+        pair_total = pair_mask.sum().clamp_min(1.0)
     loss = disparity.new_zeros(())
     for i, prediction in enumerate(predictions):
-        error = (-prediction.float() - disparity.unsqueeze(1)).abs()
-        loss = loss + gamma ** (count - 1 - i) * (error * mask).sum() / total
+        weight = gamma ** (count - 1 - i)
+        estimate = -prediction.float()[:, 0]
+        error = (estimate - disparity).abs()
+        loss = loss + weight * (error * mask[:, 0]).sum() / total
+        if temporal:
+            estimate = estimate.unflatten(0, (-1, frames))
+            change_error = ((estimate[:, 1:] - estimate[:, :-1]) - truth_change).abs()
+            loss = loss + weight * temporal_weight * (change_error * pair_mask).sum() / pair_total
     return loss
 
 
@@ -444,7 +484,8 @@ def _window_loss(network, backend, batch: Batch, frames: slice, recipe: Recipe, 
     disparity, valid = batch.disparity[:, frames], batch.valid[:, frames]
     output = window_predictions(network, backend, left, right, recipe.iters, initial_motion_state=initial_motion_state)
     loss = sequence_loss(
-        output.predictions, disparity.flatten(0, 1), valid.flatten(0, 1), recipe.loss_gamma, recipe.edge_weight
+        output.predictions, disparity.flatten(0, 1), valid.flatten(0, 1), recipe.loss_gamma, recipe.edge_weight,
+        frames=disparity.shape[1], temporal_weight=recipe.temporal_weight,
     )
     return loss, output, _epe(output.predictions[-1], disparity, valid)
 
