@@ -233,13 +233,24 @@ FAST_4_RECIPE = replace(
     FAST_3_RECIPE, steps=1800, learning_rate=2e-4, seed=930_000, init="weights/fast-3-step200.safetensors",
     temporal_weight=1.0,
 )
+#: The fast model's fifth stretch: stream training (two 5-frame windows per clip sharing 2, the
+#: second carrying the first's motion state, batch 1) from the fourth stretch's committed weights
+#: (``weights/fast-4-step1800.safetensors``, the packaged ``bidastereo-fast``), with the temporal
+#: loss, fresh clips (seeds from 940,000): stream training cut the compact model's flicker on real
+#: frames by a quarter, and the real frames' consistency is where stretch 4 got worse.
+#: ``bidastereo train runs/fast-5 --recipe fast-5`` (docs/training.md).
+FAST_5_RECIPE = replace(
+    FAST_4_RECIPE, steps=1800, batch_size=1, learning_rate=1.5e-4, stream_training=True, overlap=2, seed=940_000,
+    init="weights/fast-4-step1800.safetensors",
+)
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
     "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
     "compact-general-stream": COMPACT_GENERAL_STREAM_RECIPE,
     "compact-general-stream-2": COMPACT_GENERAL_STREAM_2_RECIPE,
     "compact-general-stream-3": COMPACT_GENERAL_STREAM_3_RECIPE, "fast": FAST_RECIPE,
-    "fast-2": FAST_2_RECIPE, "fast-3": FAST_3_RECIPE, "fast-4": FAST_4_RECIPE, "default": Recipe(),
+    "fast-2": FAST_2_RECIPE, "fast-3": FAST_3_RECIPE, "fast-4": FAST_4_RECIPE,
+    "fast-5": FAST_5_RECIPE, "default": Recipe(),
 }
 
 
