@@ -406,16 +406,16 @@ def sequence_loss(
     to frame, which the per-frame term cannot tell from a steady one.
     """
     count = len(predictions)
-    mask = valid.unsqueeze(1).float()
+    supervised = torch.where(valid, disparity, torch.zeros_like(disparity)).detach()  # finite where unsupervised
+    mask = valid.float()
     if edge_weight:
-        band = edge_band(torch.where(valid, disparity, torch.zeros_like(disparity)).detach()).to(mask.device)
-        mask = mask * (1 + edge_weight * band.unsqueeze(1).float())
+        mask = mask * (1 + edge_weight * edge_band(supervised).to(mask.device).float())
     total = mask.sum().clamp_min(1.0)
     temporal = temporal_weight > 0 and frames > 1
     if temporal:
         if disparity.shape[0] % frames:
             raise ShapeError(f"{disparity.shape[0]} frames are not whole clips of {frames}")
-        clips = torch.where(valid, disparity, torch.zeros_like(disparity)).unflatten(0, (-1, frames))  # finite differences
+        clips = supervised.unflatten(0, (-1, frames))
         truth_change = clips[:, 1:] - clips[:, :-1]
         clip_valid = valid.unflatten(0, (-1, frames))
         pair_mask = (clip_valid[:, 1:] & clip_valid[:, :-1]).float()
@@ -424,11 +424,10 @@ def sequence_loss(
     for i, prediction in enumerate(predictions):
         weight = gamma ** (count - 1 - i)
         estimate = -prediction.float()[:, 0]
-        error = (estimate - disparity).abs()
-        loss = loss + weight * (error * mask[:, 0]).sum() / total
+        loss = loss + weight * ((estimate - disparity).abs() * mask).sum() / total
         if temporal:
-            estimate = estimate.unflatten(0, (-1, frames))
-            change_error = ((estimate[:, 1:] - estimate[:, :-1]) - truth_change).abs()
+            clip_estimate = estimate.unflatten(0, (-1, frames))
+            change_error = ((clip_estimate[:, 1:] - clip_estimate[:, :-1]) - truth_change).abs()
             loss = loss + weight * temporal_weight * (change_error * pair_mask).sum() / pair_total
     return loss
 
