@@ -235,10 +235,10 @@ FAST_4_RECIPE = replace(
 )
 #: The fast model's fifth stretch: stream training (two 5-frame windows per clip sharing 2, the
 #: second carrying the first's motion state, batch 1) from the fourth stretch's committed weights
-#: (``weights/fast-4-step1800.safetensors``, the packaged ``bidastereo-fast``), with the temporal
-#: loss, fresh clips (seeds from 940,000): stream training cut the compact model's flicker on real
-#: frames by a quarter, and the real frames' consistency is where stretch 4 got worse.
-#: ``bidastereo train runs/fast-5 --recipe fast-5`` (docs/training.md).
+#: (``weights/fast-4-step1800.safetensors``), with the temporal loss, fresh clips (seeds from
+#: 940,000): stream training cut the compact model's flicker on real frames by a quarter, and the
+#: real frames' consistency is where stretch 4 got worse. Its run is the packaged
+#: ``bidastereo-fast``. ``bidastereo train runs/fast-5 --recipe fast-5`` (docs/training.md).
 FAST_5_RECIPE = replace(
     FAST_4_RECIPE, steps=1800, batch_size=1, learning_rate=1.5e-4, stream_training=True, overlap=2, seed=940_000,
     init="weights/fast-4-step1800.safetensors",
