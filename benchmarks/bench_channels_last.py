@@ -42,7 +42,7 @@ def measure(checkpoint: str, left: np.ndarray, right: np.ndarray, repeat: int) -
     model = StereoVideoModel.from_pretrained(checkpoint)
     seconds: dict[str, list[float]] = {name: [] for name in LAYOUTS}
     disparity = {}
-    for name, layout in LAYOUTS.items():
+    for layout in LAYOUTS.values():  # a warm-up in each layout
         set_layout(model.network, layout)
         model.predict(left[:3], right[:3])
     for _ in range(repeat):
