@@ -9,11 +9,19 @@ each at its recommended settings (or the best of a settings sweep, ``--sweep-cli
 2. **unseen**: clips of :mod:`bidastereo.raycast`, ray-cast 3D scenes built on another idea
    (perspective, curved surfaces, shading, a forward-moving camera) that training never draws
    from. This measures generalization;
-3. **quick-start**: the README's quick-start clip exactly as 0.2.0's ``bidastereo synth demo/``
+3. **unseen, photo textures** (``--unseen-photo-clips``): ray-cast clips of the unseen set's seeds
+   where a shape wears a real photograph with probability 0.6 (``RaycastOptions(photo_textures=0.6)``:
+   the test photographs of :mod:`bidastereo.photos`, which training never uses). Skipped, saying
+   so, where the photographs are missing (the ``train`` extra). This measures real surfaces;
+4. **quick-start**: the README's quick-start clip exactly as 0.2.0's ``bidastereo synth demo/``
    writes it (seed 0, 20 frames of 256x320, :data:`QUICK_START`), a fixed test case;
-4. **real** (``--real``, e.g. ``../shared/real-demo``): frames without ground truth, scored by
+5. **real** (``--real``, e.g. ``../shared/real-demo``): frames without ground truth, scored by
    the left-right photometric error and the flow-consistency (flicker) score over the pixels
-   where SGBM gives a value.
+   where SGBM gives a value, and by agreement with SGBM where SGBM is trustworthy: the fractions
+   of the pixels whose SGBM disparity passes a left-right check (:func:`lr_consistent`, against
+   SGBM's right-view disparity) where a method is within 1 px and within 3 px of SGBM, overall and
+   in the edge band (those pixels within 3 px of a jump of more than 1 px of SGBM's disparity):
+   near depth edges, where blurred disparities err.
 
 On the sets with ground truth: EPE, the EPE near depth edges (``edge_epe``: within 2 px of a
 ground-truth disparity jump of more than 1 px, :func:`bidastereo.metrics.edge_band`), bad-1px,
@@ -35,8 +43,8 @@ recommended and flipped, labelled by its value: what carrying the motion state a
 worth, overall and at window boundaries (use clips longer than one window, e.g. ``--frames 20``).
 
 Pictures go to ``--out`` (default ``benchmarks/output``, not committed): the first frame of the
-quick-start clip and of an unseen clip (left frame, ground truth, each model, SGBM) and of the
-real frames. Run by hand, e.g.::
+quick-start clip, of an unseen clip and of a photo-textured one (left frame, ground truth, each
+model, SGBM) and of the real frames. Run by hand, e.g.::
 
     python benchmarks/quality.py --checkpoint bidastereo-compact --compare runs/compact-0.2.0.safetensors \
         --real ../shared/real-demo --json benchmarks/results/quality.json
@@ -56,7 +64,8 @@ import torch
 
 from bidastereo import StereoVideoModel
 from bidastereo.machine import describe_machine
-from bidastereo.metrics import edge_band_epe, flow_consistency_from_frames, photometric_error, sequence_metrics
+from bidastereo.metrics import edge_band, edge_band_epe, flow_consistency_from_frames, photometric_error, sequence_metrics
+from bidastereo.photos import missing_photos
 from bidastereo.raycast import RaycastOptions, generate_scene_clip
 from bidastereo.schedule import make_schedule, plan
 from bidastereo.synthetic import QUICK_START, SceneOptions, generate_clip
@@ -64,8 +73,10 @@ from bidastereo.training import TEST_SEED, VALIDATION_SEED
 
 #: The settings sweep runs on validation clips at the test size (not the training validation set).
 SWEEP_SEED = VALIDATION_SEED + 1000
-#: Seeds of the unseen (ray-cast) test family.
+#: Seeds of the unseen (ray-cast) test family, with and without photo textures.
 UNSEEN_SEED = 0
+#: The share of the shapes of the photo-textured unseen set that wear a photograph.
+UNSEEN_PHOTO_TEXTURES = 0.6
 #: The README's quick-start clip (``bidastereo.synthetic.QUICK_START``, seed 0), as 0.2.0 wrote it.
 QUICK_START_SEED = 0
 #: SGBM block sizes tried on each set.
@@ -91,6 +102,13 @@ def sgbm_video(left: np.ndarray, right: np.ndarray, num_disparities: int, block:
     return np.stack([sgbm(l, r, num_disparities, block) for l, r in zip(left, right)])
 
 
+def sgbm_right_video(left: np.ndarray, right: np.ndarray, num_disparities: int, block: int = 5) -> np.ndarray:
+    """SGBM's disparity of the right view (a right pixel x matches the left one at x + d): SGBM on
+    the mirrored pair with the views swapped, mirrored back."""
+    mirrored = sgbm_video(right[:, :, ::-1].copy(), left[:, :, ::-1].copy(), num_disparities, block)
+    return mirrored[:, :, ::-1].copy()
+
+
 def tuned_sgbm(clips: list, num_disparities: int) -> tuple[int, list[np.ndarray]]:
     """The block size with the lowest dense EPE on ``clips``, and its disparities per clip."""
     best = None
@@ -108,6 +126,38 @@ def scores(prediction: np.ndarray, truth: np.ndarray, valid: np.ndarray | None =
     metrics = sequence_metrics(torch.from_numpy(prediction), torch.from_numpy(truth), None if valid is None else torch.from_numpy(valid), strict=True)
     edges = edge_band_epe(prediction, truth, valid)
     return {**{short: metrics[key] for short, key in SUMMARY.items()}, "edge_epe": edges.mean}
+
+
+def lr_consistent(left_disparity: np.ndarray, right_disparity: np.ndarray, tolerance: float = 1.0) -> np.ndarray:
+    """Where the right view confirms the left view's disparity, ``[..., H, W]`` boolean:
+    ``|d_L(x) - d_R(x - d_L(x))| <= tolerance`` (``x - d_L(x)`` rounded). False where either map
+    has no value (NaN) or the match falls outside the frame, and at occlusions (left pixels hidden
+    from the right camera, whose match lands on the occluder), where a matcher's value is a guess."""
+    width = left_disparity.shape[-1]
+    target = np.rint(np.arange(width) - np.nan_to_num(left_disparity, nan=0.0)).astype(np.int64)
+    inside = (target >= 0) & (target < width)
+    matched = np.take_along_axis(right_disparity, np.clip(target, 0, width - 1), axis=-1)
+    return np.isfinite(left_disparity) & inside & (np.abs(left_disparity - matched) <= tolerance)
+
+
+def fill_holes(disparity: np.ndarray) -> np.ndarray:
+    """``disparity`` ``[..., W]`` with each NaN set to the smaller of the nearest values left and
+    right in its row (an occluded pixel takes the background's disparity, so a depth edge stays at
+    the occluder's border), 0 in a row without values: finite, for :func:`edge_band`."""
+    width = disparity.shape[-1]
+    valid, columns = np.isfinite(disparity), np.arange(width)
+    before = np.maximum.accumulate(np.where(valid, columns, -1), axis=-1)  # -1: none to the left
+    after = np.minimum.accumulate(np.where(valid, columns, width)[..., ::-1], axis=-1)[..., ::-1]  # width: none
+    from_left = np.where(before >= 0, np.take_along_axis(disparity, np.clip(before, 0, width - 1), axis=-1), np.nan)
+    from_right = np.where(after < width, np.take_along_axis(disparity, np.clip(after, 0, width - 1), axis=-1), np.nan)
+    return np.nan_to_num(np.fmin(from_left, from_right), nan=0.0)
+
+
+def within_shares(disparity: np.ndarray, reference: np.ndarray, mask: np.ndarray, thresholds=(1, 3)) -> dict:
+    """For each threshold (px): the fraction of the ``mask`` pixels where ``disparity`` is within
+    it of ``reference`` (NaN for an empty mask)."""
+    errors = np.abs(disparity - reference)[mask]
+    return {t: float((errors <= t).mean()) if errors.size else float("nan") for t in thresholds}
 
 
 def boundary_pairs(settings: dict, frames: int) -> np.ndarray:
@@ -156,8 +206,8 @@ def layered_clips(first_seed: int, count: int, args: argparse.Namespace) -> list
     return [generate_clip(first_seed + k, options) for k in range(count)]
 
 
-def unseen_clips(count: int, args: argparse.Namespace) -> list:
-    options = RaycastOptions(height=args.size[0], width=args.size[1], frames=args.frames)
+def unseen_clips(count: int, args: argparse.Namespace, photo_textures: float = 0.0) -> list:
+    options = RaycastOptions(height=args.size[0], width=args.size[1], frames=args.frames, photo_textures=photo_textures)
     return [generate_scene_clip(UNSEEN_SEED + k, options) for k in range(count)]
 
 
@@ -249,6 +299,8 @@ def real_set(folder: Path, models: dict, settings: dict, args: argparse.Namespac
             best = (error, block, output)
     _, block, classical = best
     valid = np.isfinite(classical)
+    consistent = lr_consistent(classical, sgbm_right_video(left, right, args.real_disparities, block))
+    edges = consistent & edge_band(fill_holes(classical), radius=3).numpy()
     candidates = {label: model.predict(left, right, **settings[label]).disparity.numpy() for label, model in models.items()}
     candidates[f"SGBM (block {block})"] = np.nan_to_num(classical, nan=0.0)
     candidates["zero disparity"] = np.zeros(left.shape[:3], np.float32)
@@ -258,15 +310,20 @@ def real_set(folder: Path, models: dict, settings: dict, args: argparse.Namespac
             "photometric": photometric_error(left, right, disparity, mask=valid).mean,
             "consistency": flow_consistency_from_frames(left, disparity, mask=valid).mean,
             "photometric (all pixels)": photometric_error(left, right, disparity).mean,
+            **{f"within {t} px of SGBM LR-consistent": v for t, v in within_shares(disparity, classical, consistent).items()},
+            **{f"within {t} px of SGBM, edges": v for t, v in within_shares(disparity, classical, edges).items()},
         }))
     sgbm_row = rows[len(models)][1]
     for name, values in rows[: len(models)]:
         values["photometric / SGBM"] = values["photometric"] / sgbm_row["photometric"]
         values["consistency / SGBM"] = values["consistency"] / sgbm_row["consistency"]
-    print(f"real: {len(pairs)} frames of {left.shape[2]}x{left.shape[1]}, SGBM valid on {100 * valid.mean():.1f}% of pixels")
-    print(table(rows, ["photometric", "consistency", "photometric (all pixels)", "photometric / SGBM", "consistency / SGBM"]) + "\n", flush=True)
+    print(f"real: {len(pairs)} frames of {left.shape[2]}x{left.shape[1]}, SGBM valid on {100 * valid.mean():.1f}% of pixels, "
+          f"LR-consistent on {100 * consistent.mean():.1f}% ({100 * edges.mean():.1f}% in its edge band); within: fractions of those")
+    print(table(rows, ["photometric", "consistency", "photometric (all pixels)", "photometric / SGBM", "consistency / SGBM",
+                       *(key for key in rows[0][1] if key.startswith("within"))]) + "\n", flush=True)
     maps = {"left": left[0], **{label: candidates[label][0] for label in models}, "SGBM": classical[0]}
     report = {"frames": len(pairs), "size": list(left.shape[1:3]), "sgbm_block": block, "sgbm_coverage": float(valid.mean()),
+              "sgbm_lr_consistent": float(consistent.mean()), "sgbm_lr_consistent_edges": float(edges.mean()),
               "rows": [{"method": n, **v} for n, v in rows]}
     return report, maps
 
@@ -297,7 +354,8 @@ def picture(maps: dict, path: Path) -> None:
 
 
 #: The card's name of each set of a report.
-CARD_SETS = {"unseen": "unseen_raycast", "quick_start": "quick_start", "held_out": "held_out_synthetic"}
+CARD_SETS = {"unseen": "unseen_raycast", "unseen_photo": "unseen_photo_raycast", "quick_start": "quick_start",
+             "held_out": "held_out_synthetic"}
 
 
 def export_card(report: dict, label: str, command: str) -> dict:
@@ -353,6 +411,8 @@ def main() -> None:
     parser.add_argument("--compare", action="append", default=[], help="another checkpoint measured in the same run (repeatable)")
     parser.add_argument("--clips", type=int, default=20, help="held-out clips of the training generator (0: none)")
     parser.add_argument("--unseen-clips", type=int, default=10, help="ray-cast clips (0: none)")
+    parser.add_argument("--unseen-photo-clips", type=int,
+                        help="ray-cast clips with photo textures, the unseen set's seeds (default: --unseen-clips; 0: none)")
     parser.add_argument("--frames", type=int, default=20, help="frames per held-out and unseen clip")
     parser.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(256, 320), help="HxW")
     parser.add_argument("--no-quick-start", action="store_true", help="skip the quick-start clip")
@@ -404,6 +464,16 @@ def main() -> None:
         report["unseen"], maps = ground_truth_set("unseen (ray-cast)", unseen_clips(args.unseen_clips, args), models, settings, args.precisions)
         report["unseen"]["seeds_from"] = UNSEEN_SEED
         picture(maps, args.out / "unseen.png")
+    photo_clips = args.unseen_clips if args.unseen_photo_clips is None else args.unseen_photo_clips
+    missing = missing_photos("test") if photo_clips else []
+    if missing:
+        print(f"unseen, photo textures: skipped, the test photographs are missing ({', '.join(missing)}); "
+              "install them with pip install 'bidastereo[train]'\n", flush=True)
+    elif photo_clips:
+        clips = unseen_clips(photo_clips, args, UNSEEN_PHOTO_TEXTURES)
+        report["unseen_photo"], maps = ground_truth_set("unseen, photo textures (ray-cast)", clips, models, settings, args.precisions)
+        report["unseen_photo"].update(seeds_from=UNSEEN_SEED, photo_textures=UNSEEN_PHOTO_TEXTURES)
+        picture(maps, args.out / "unseen_photo.png")
     if not args.no_quick_start:
         clips = [generate_clip(QUICK_START_SEED, QUICK_START)]
         report["quick_start"], maps = ground_truth_set("quick-start clip", clips, models, settings, args.precisions)

@@ -318,3 +318,24 @@ def test_the_example_runs_the_graph_with_onnxruntime_alone(tiny_export, tmp_path
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     assert "ran with onnxruntime only" in result.stdout and "frame 4: disparity median" in result.stdout
+
+
+def test_a_network_with_the_edge_refinement_exports_and_runs_in_onnxruntime(tmp_path: Path) -> None:
+    """The graph carries the refinement (it needs the frames, which the graph takes anyway)."""
+    from bidastereo.export import OnnxWindow, WindowGraph, export_onnx
+    from bidastereo.network import BiDAStereoNet
+
+    torch.manual_seed(5)
+    config = tiny_model().config.with_refinement()
+    network = BiDAStereoNet(config).eval()
+    torch.nn.init.normal_(network.refinement.residual.weight, std=0.05)
+    model = StereoVideoModel(network, None, flow="dis", device="cpu")
+    exported = export_onnx(model, tmp_path / "refined.onnx", frames=3, height=40, width=48, iters=2)
+    inputs = window_inputs(config, 3, 128, 128, seed=1, carried=[False, True, False])
+    with torch.no_grad():
+        expected, _ = WindowGraph(network, 2)(*inputs)
+        torch.nn.init.zeros_(network.refinement.residual.weight)
+        unrefined, _ = WindowGraph(network, 2)(*inputs)
+    disparity, _ = OnnxWindow(exported.path, threads=1)(*inputs)
+    assert_close_px(disparity, expected)
+    assert float((disparity - unrefined).abs().max()) > 1e-2  # the refinement is in the graph

@@ -140,6 +140,7 @@ class StandInNetwork:
     """Features carry the frame index; the output encodes (window call, frame index)."""
 
     config = BiDAStereoConfig()
+    refinement = None  # no image-guided refinement: refine() is given no images
 
     def __init__(self) -> None:
         self.calls = 0
@@ -150,7 +151,8 @@ class StandInNetwork:
     def initial_motion_state(self, num_frames, height, width):
         return torch.zeros(num_frames, 1, height, width)
 
-    def refine(self, left, right, forward, backward, frames, iters, *, initial_motion_state=None):
+    def refine(self, left, right, forward, backward, frames, iters, *, initial_motion_state=None, images=None):
+        assert images is None
         assert len(forward) == len(backward) == frames - 1
         frame_ids = left[:, 0, 0, 0]
         value = -(self.calls * 1000 + frame_ids).view(-1, 1, 1, 1)

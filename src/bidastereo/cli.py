@@ -610,9 +610,11 @@ def add_train_arguments(run: argparse.ArgumentParser) -> None:
                      help="starting recipe: compact (0.2.0's bidastereo-compact from scratch, default), compact-general "
                      "(fine-tuning those weights on data built to generalize), compact-general-stream[-2|-3] (the shipped "
                      "compact model's stream-training stretches), compact-stream (stream training from a finished compact "
-                     "run; not part of a shipped model), fast and fast-2 to fast-5 (the fast model's stretches, "
-                     "docs/training.md) or default (Recipe())")
-    run.add_argument("--config", help="compact, official, or a JSON file of BiDAStereoConfig.to_dict()")
+                     "run; not part of a shipped model), fast and fast-2 to fast-6 (the fast model's stretches; "
+                     "fast-6 adds the edge refinement and photo textures), fast-6-ablation-both|textures|refinement "
+                     "(its ablation, docs/training.md) or default (Recipe())")
+    run.add_argument("--config", help="compact, fast, official (each optionally +refinement: with the edge refinement), "
+                     "or a JSON file of BiDAStereoConfig.to_dict()")
     run.add_argument("--steps", type=positive_integer)
     run.add_argument("--batch-size", type=positive_integer)
     run.add_argument("--frames", type=positive_integer, help="frames per training window")

@@ -6,7 +6,7 @@ dataclasses, so a narrower variant is a different config, not an edit of the net
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 
 def _require(condition: bool, message: str) -> None:
@@ -44,6 +44,29 @@ class RAFTConfig:
 
 
 @dataclass(frozen=True)
+class RefinementConfig:
+    """The image-guided edge refinement after the last upsampling (not in the paper).
+
+    A small 2D network that sees the left frame, the upsampled disparity and the photometric
+    error of the right frame warped by it, and adds a residual to the disparity: its blocks run
+    at ``1 / resolution`` of the frame, then a two-layer head at full resolution puts the edges
+    where the full-resolution image has them (StereoNet's and HITNet's refinement stages).
+    """
+
+    channels: int = 16  # width of the blocks at 1 / resolution
+    dilations: tuple[int, ...] = (1, 2, 4, 8, 1, 1)  # one dilated 3x3 residual block per entry
+    head_channels: int = 8  # width of the full-resolution head's hidden layer
+    resolution: int = 2  # the blocks run at 1 / resolution of the frame (1 or 2)
+    disparity_scale: float = 32.0  # the disparity enters the network divided by this
+
+    def __post_init__(self) -> None:
+        _require(self.resolution in (1, 2), f"refinement resolution must be 1 or 2, got {self.resolution}")
+        _require(self.channels >= 1 and self.head_channels >= 1, "refinement widths must be positive")
+        _require(all(d >= 1 for d in self.dilations), f"refinement dilations must be >= 1, got {self.dilations}")
+        _require(self.disparity_scale > 0, f"refinement disparity_scale must be > 0, got {self.disparity_scale}")
+
+
+@dataclass(frozen=True)
 class StereoConfig:
     """The stereo part: feature encoder, TFCL and the motion-propagation update module."""
 
@@ -65,6 +88,8 @@ class StereoConfig:
     scales: tuple[int, ...] = (16, 8, 4)
     # The disparity head's first 3x3x3 convolution as a 1x3x3 (space) then a 3x1x1 (time) one.
     factored_head: bool = False
+    # The image-guided edge refinement of the final disparity; None (the paper's networks): none.
+    refinement: RefinementConfig | None = None
 
     def __post_init__(self) -> None:
         _require(self.hidden_dim + self.context_dim == self.encoder.output_dim,
@@ -147,6 +172,10 @@ class BiDAStereoConfig:
         )
         return cls(stereo=stereo, iters=8, min_padded_size=32)
 
+    def with_refinement(self, refinement: RefinementConfig | None = None) -> BiDAStereoConfig:
+        """This architecture with the image-guided edge refinement (default :class:`RefinementConfig`)."""
+        return replace(self, stereo=replace(self.stereo, refinement=refinement or RefinementConfig()))
+
     def to_dict(self) -> dict:
         """Plain nested dict (JSON-serialisable) of every field; :meth:`from_dict` inverts it."""
         return asdict(self)
@@ -159,6 +188,8 @@ class BiDAStereoConfig:
             stereo = dict(data["stereo"])
             raft["encoder"] = EncoderConfig(**_tuples(raft["encoder"]))
             stereo["encoder"] = EncoderConfig(**_tuples(stereo["encoder"]))
+            if stereo.get("refinement") is not None:  # configs saved before it existed have no key: none
+                stereo["refinement"] = RefinementConfig(**_tuples(stereo["refinement"]))
             rest = {k: v for k, v in data.items() if k not in ("raft", "stereo")}
             return cls(raft=RAFTConfig(**_tuples(raft)), stereo=StereoConfig(**_tuples(stereo)), **rest)
         except (KeyError, TypeError) as error:

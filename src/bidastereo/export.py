@@ -85,7 +85,7 @@ class WindowGraph(nn.Module):
         state = torch.where(carried.view(-1, 1, 1, 1) > 0.5, motion_state, learned)
         output = self.network.refine(
             features[:frames], features[frames:], flow_forward, flow_backward, frames, self.iters,
-            initial_motion_state=state,
+            initial_motion_state=state, images=(left, right) if self.network.refinement is not None else None,
         )  # fmt: skip
         return output.disparity_flow[:, 0].abs(), output.motion_state_1_16
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
+from .photos import PHOTO_SETS, load_photos
 from .synthetic import SyntheticClip
 
 
@@ -40,6 +41,10 @@ class RaycastOptions:
     objects: tuple[int, int] = (3, 8)  # fewest and most boxes, spheres and cylinders
     near_disparity: tuple[float, float] = (0.06, 0.14)  # disparity 2 m ahead, a fraction of the width (the baseline)
     noise: float = 1.5  # std of the per-frame sensor noise, grey levels
+    # Real surfaces: probability that a shape wears a real photograph (bidastereo.photos, the
+    # "test" set, which training never sees; needs the train extra) instead of a solid texture.
+    photo_textures: float = 0.0
+    photos: str = "test"
 
     def __post_init__(self) -> None:
         if self.height < 16 or self.width < 16:
@@ -48,6 +53,10 @@ class RaycastOptions:
             raise InputError(f"a ray-cast clip needs at least 1 frame, got {self.frames}")
         if not 0 <= self.objects[0] <= self.objects[1]:
             raise InputError(f"objects must be (fewest, most) with 0 <= fewest <= most, got {self.objects}")
+        if not 0 <= self.photo_textures <= 1:
+            raise InputError(f"photo_textures must be a probability in [0, 1], got {self.photo_textures}")
+        if self.photos not in PHOTO_SETS:
+            raise InputError(f"photos must be one of {sorted(PHOTO_SETS)}, got {self.photos!r}")
         low, high = self.near_disparity
         if not 0 < low <= high < 0.5:
             raise InputError(f"near_disparity must be (low, high) with 0 < low <= high < 0.5, got {self.near_disparity}")
@@ -112,13 +121,13 @@ def _make_world(rng: np.random.Generator, options: RaycastOptions, camera_height
     all at least 2 m ahead of where the camera ends (``travel`` metres from its start)."""
     still = np.zeros(3)
     shapes = [
-        _Shape("plane", np.array([0.0, camera_height, 0.0]), still, np.array([0.0, -1.0, 0.0]), 0.0, _texture(rng, ground=True)),
-        _Shape("plane", np.array([0.0, 0.0, travel + rng.uniform(12, 40)]), still, np.array([0.0, 0.0, -1.0]), 0.0, _texture(rng)),
+        _Shape("plane", np.array([0.0, camera_height, 0.0]), still, np.array([0.0, -1.0, 0.0]), 0.0, _texture(rng, options, ground=True)),
+        _Shape("plane", np.array([0.0, 0.0, travel + rng.uniform(12, 40)]), still, np.array([0.0, 0.0, -1.0]), 0.0, _texture(rng, options)),
     ]
     for side in (-1.0, 1.0):
         if rng.random() < 0.5:
             shapes.append(_Shape("plane", np.array([side * rng.uniform(2.5, 6), 0.0, 0.0]), still,
-                                 np.array([-side, 0.0, 0.0]), 0.0, _texture(rng)))
+                                 np.array([-side, 0.0, 0.0]), 0.0, _texture(rng, options)))
     for _ in range(int(rng.integers(options.objects[0], options.objects[1] + 1))):
         kind = str(rng.choice(["box", "sphere", "cylinder"]))
         distance = travel + 2.0 * (15.0 / 2.0) ** rng.random()  # log-uniform from 2 to 15 m ahead of the end
@@ -137,7 +146,7 @@ def _make_world(rng: np.random.Generator, options: RaycastOptions, camera_height
             radius, half_height = rng.uniform(0.1, 0.6), rng.uniform(0.3, 1.5)
             centre = np.array([x, camera_height - half_height, distance])
             size = np.array([radius, half_height, 0.0])
-        shapes.append(_Shape(kind, centre, velocity, size, float(rng.uniform(0, math.pi)), _texture(rng)))
+        shapes.append(_Shape(kind, centre, velocity, size, float(rng.uniform(0, math.pi)), _texture(rng, options)))
     return shapes
 
 
@@ -155,14 +164,22 @@ def _camera_path(rng: np.random.Generator, frames: int) -> list[tuple[np.ndarray
     return path
 
 
-def _texture(rng: np.random.Generator, ground: bool = False) -> tuple:
-    """A solid texture: kind, spatial scale (metres), a colour palette and a noise seed."""
+def _texture(rng: np.random.Generator, options: RaycastOptions, ground: bool = False) -> tuple:
+    """A solid texture: kind, spatial scale (metres), a colour palette and a noise seed; or a
+    photograph: ``("photo", metres per photo pixel, the recoloured photo, 0)``."""
     kinds = ["noise", "marble", "tiles", "rings", "plain"]
     kind = str(rng.choice(kinds, p=[0.35, 0.2, 0.25 if not ground else 0.35, 0.1, 0.1 if not ground else 0.0]))
     muted = rng.uniform(0.2, 1.0)
     palette = rng.uniform(20, 235, size=(3, 3))
     palette = muted * palette + (1 - muted) * palette.mean(axis=1, keepdims=True)
-    return kind, float(rng.uniform(0.05, 0.6)), palette, int(rng.integers(1 << 30))
+    texture = kind, float(rng.uniform(0.05, 0.6)), palette, int(rng.integers(1 << 30))
+    if options.photo_textures and rng.random() < options.photo_textures:
+        photos = load_photos(options.photos)
+        photo = photos[int(rng.integers(len(photos)))]
+        grey = photo.mean(axis=-1, keepdims=True)
+        recoloured = np.clip((grey + rng.uniform(0.5, 1.2) * (photo - grey)) * rng.uniform(0.8, 1.2, size=3), 0, 255)
+        texture = "photo", float(rng.uniform(0.004, 0.015)), recoloured.astype(np.float32), 0
+    return texture
 
 
 # ----------------------------------------------------------------------------- ray casting
@@ -292,6 +309,8 @@ def _solid_texture(texture: tuple, points: np.ndarray) -> np.ndarray:
     """RGB of a solid texture at points ``[N, 3]`` (metres, in the shape's frame)."""
     kind, scale, palette, seed = texture
     p = points / scale
+    if kind == "photo":
+        return _photo_at(palette, p)
     if kind == "plain":
         value = 0.5 + 0.1 * _noise3(p * 0.5, seed, 2)
     elif kind == "noise":
@@ -306,6 +325,27 @@ def _solid_texture(texture: tuple, points: np.ndarray) -> np.ndarray:
     value = np.clip(value, 0, 1)
     stops = np.array([0.0, 0.5, 1.0])
     return np.stack([np.interp(value, stops, palette[:, c]) for c in range(3)], axis=-1)
+
+
+def _photo_at(photo: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """RGB of ``photo`` at points ``[N, 3]`` in photo pixels: projected along (-0.7, -0.7, 1), which
+    no axis-aligned plane contains, and the photo mirrored at its borders to tile space."""
+    u = pixels[:, 0] + 0.7 * pixels[:, 2]
+    v = pixels[:, 1] + 0.7 * pixels[:, 2]
+    height, width = photo.shape[:2]
+    xs, ys = _mirror(u, width), _mirror(v, height)
+    x0 = np.minimum(np.floor(xs).astype(np.int64), width - 2)
+    y0 = np.minimum(np.floor(ys).astype(np.int64), height - 2)
+    fx, fy = (xs - x0)[:, None], (ys - y0)[:, None]
+    top = photo[y0, x0] * (1 - fx) + photo[y0, x0 + 1] * fx
+    bottom = photo[y0 + 1, x0] * (1 - fx) + photo[y0 + 1, x0 + 1] * fx
+    return (top * (1 - fy) + bottom * fy).astype(np.float64)  # bilinear
+
+
+def _mirror(x: np.ndarray, size: int) -> np.ndarray:
+    """``x`` folded into ``[0, size - 1]`` by mirroring at both ends (a triangle wave)."""
+    period = 2.0 * (size - 1)
+    return (size - 1) - np.abs(np.mod(x, period) - (size - 1))
 
 
 def _noise3(points: np.ndarray, seed: int, octaves: int) -> np.ndarray:

@@ -108,8 +108,12 @@ class _WindowRunner:
                 if carried:
                     fresh = self.network.initial_motion_state(1, *self._state_size(left.shape[-2:]))
                     initial_state = torch.cat([carried.get(f, fresh) for f in frames])
+                images = None
+                if self.network.refinement is not None:
+                    images = tuple(torch.stack([self.images[f][side] for f in frames]).to(self.device) for side in (0, 1))
                 output = self.network.refine(
-                    left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state
+                    left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state,
+                    images=images,
                 )
                 disparity, states = output.disparity_flow[:, 0].abs(), output.motion_state_1_16
         if self.options.carry_state:

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError
+from .photos import PHOTO_SETS, photo_texture
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,13 @@ class SceneOptions:
     # Non-planar surfaces: probability that a layer is a dome or a cylinder instead of a plane
     # (off by default, so that the clips of earlier seeds stay as they were).
     curved: float = 0.0
+    # Real surfaces: probability that a layer wears a crop of a real photograph (bidastereo.photos;
+    # needs the train extra) from the set ``photos`` names ("training"; "test" is the test family's).
+    photo_textures: float = 0.0
+    photos: str = "training"
+    # Large untextured regions with real shading: probability that an untextured layer is lit
+    # (a smooth relief under a directional light) instead of a faint gradient.
+    shading: float = 0.0
 
     def __post_init__(self) -> None:
         if self.height < 8 or self.width < 8:
@@ -78,8 +86,11 @@ class SceneOptions:
             raise InputError(f"max_slant must be in [0, 0.5), got {self.max_slant}")
         if not 0 <= self.shared_texture <= 1:
             raise InputError(f"shared_texture must be a probability in [0, 1], got {self.shared_texture}")
-        if not 0 <= self.curved <= 1:
-            raise InputError(f"curved must be a probability in [0, 1], got {self.curved}")
+        for name in ("curved", "photo_textures", "shading"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise InputError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
+        if self.photos not in PHOTO_SETS:
+            raise InputError(f"photos must be one of {sorted(PHOTO_SETS)}, got {self.photos!r}")
         if not 0 <= self.objects[0] <= self.objects[1]:
             raise InputError(f"objects must be (fewest, most) with 0 <= fewest <= most, got {self.objects}")
 
@@ -312,7 +323,9 @@ def _shape_mask(rng: np.random.Generator, side: int) -> np.ndarray:
 def _texture(rng: np.random.Generator, height: int, width: int, options: SceneOptions) -> np.ndarray:
     """An RGB texture ``[height, width, 3]`` float32 in [0, 255] of a randomly chosen kind."""
     if rng.random() < options.textureless:
-        texture = _flat(rng, height, width)
+        texture = _shaded(rng, height, width) if options.shading and rng.random() < options.shading else _flat(rng, height, width)
+    elif options.photo_textures and rng.random() < options.photo_textures:
+        texture = photo_texture(rng, height, width, options.photos)
     elif options.rich_textures:
         texture = _rich_texture(rng, height, width)
     else:
@@ -449,6 +462,23 @@ def _flat(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
     gradient = (xs / width - 0.5) * rng.normal(0, 20) + (ys / height - 0.5) * rng.normal(0, 20)
     values = rng.uniform(20, 235, 3)[None, None] + gradient[..., None]
     return (values + rng.normal(0, 1.0) * _value_noise(rng, height, width, 2, 4.0)[..., None]).astype(np.float32)
+
+
+def _shaded(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """An untextured, lit surface: one colour under a directional light on a smooth relief
+    (Lambertian shading of a low-frequency height field), the faint noise of a real wall."""
+    relief = _value_noise(rng, height, width, 2, float(rng.uniform(32, 128))) * rng.uniform(4, 40)
+    dy, dx = np.gradient(relief.astype(np.float32))
+    normal = np.stack([-dx, -dy, np.ones_like(dx)], axis=-1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    light = rng.normal(0, 1, 3)
+    light[2] = abs(light[2]) + 0.5
+    light /= np.linalg.norm(light)
+    ambient = rng.uniform(0.2, 0.5)
+    shade = ambient + (1 - ambient) * np.clip(normal @ light, 0, 1)
+    colour = rng.uniform(30, 240, 3)
+    values = shade[..., None] * colour[None, None] + rng.normal(0, 0.7, size=(height, width, 1))
+    return values.astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- rendering

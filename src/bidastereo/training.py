@@ -60,6 +60,7 @@ CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "train.log"
 RECIPE_NAME = "recipe.json"
 BEST_NAME = "best.pt"
+REFINEMENT_PREFIX = "refinement."  # the edge refinement's keys in a stereo state dict
 
 
 def _tuples(options: dict) -> dict:
@@ -140,6 +141,10 @@ class Recipe:
         return 2 * self.frames - self.overlap if self.stream_training else self.frames
 
     def model_config(self) -> BiDAStereoConfig:
+        """The architecture ``config`` names; a ``+refinement`` suffix adds the edge refinement."""
+        base, plus, extra = self.config.partition("+")
+        if plus and extra == "refinement" and base in ("compact", "fast", "official"):
+            return replace(self, config=base).model_config().with_refinement()
         if self.config == "compact":
             return BiDAStereoConfig.compact()
         if self.config == "official":
@@ -150,7 +155,7 @@ class Recipe:
         try:
             return BiDAStereoConfig.from_dict(json.loads(path.read_text()))
         except (OSError, json.JSONDecodeError, ValueError) as error:
-            raise InputError(f"recipe config {self.config!r} is neither 'compact', 'official' nor a readable config JSON: {error}") from None
+            raise InputError(f"recipe config {self.config!r} is neither 'compact', 'fast', 'official' (each optionally with '+refinement') nor a readable config JSON: {error}") from None
 
 
 #: 0.2.0's ``bidastereo-compact`` (its only stage), from scratch: ``bidastereo train runs/compact``.
@@ -243,6 +248,29 @@ FAST_5_RECIPE = replace(
     FAST_4_RECIPE, steps=1800, batch_size=1, learning_rate=1.5e-4, stream_training=True, overlap=2, seed=940_000,
     init="weights/fast-4-step1800.safetensors",
 )
+#: The data of issue 33: ``fast-5``'s scenes with a third of the textures cut from real photographs
+#: (:mod:`bidastereo.photos`, the training set), lit untextured regions, and what real cameras
+#: add (defocus, motion blur, vignetting, exposure changes over time) beside the blur, noise and
+#: JPEG that the augmentation already had.
+PHOTO_SCENE = {**FAST_5_RECIPE.scene, "photo_textures": 0.35, "shading": 0.5}
+PHOTO_AUGMENT = {**FAST_5_RECIPE.augment, "defocus": 0.15, "motion_blur": 0.15, "vignetting": 0.3, "exposure": 0.02}
+#: The fast model's sixth stretch (issue 33): ``fast-5``'s recipe from its committed weights
+#: (``weights/fast-5-step1800.safetensors``) with the edge refinement added (it starts as the
+#: identity) on the photographic data, fresh clips (seeds from 950,000), in bf16 (first trained on
+#: a Xeon with AMX, where a step took 0.7x fp32's time).
+#: ``bidastereo train runs/fast-6 --recipe fast-6`` (docs/training.md).
+FAST_6_RECIPE = replace(
+    FAST_5_RECIPE, config="fast+refinement", steps=1200, seed=950_000, init="weights/fast-5-step1800.safetensors",
+    scene=PHOTO_SCENE, augment=PHOTO_AUGMENT, precision="bf16",
+)
+#: Its ablation: three short stretches from the same weights on the same clip seeds (960,000),
+#: with both levers, the photographic data alone (no refinement), and the refinement alone
+#: (``fast-5``'s procedural data), so that a benchmark can say which lever paid.
+FAST_6_ABLATION_BOTH_RECIPE = replace(FAST_6_RECIPE, steps=150, seed=960_000)
+FAST_6_ABLATION_TEXTURES_RECIPE = replace(FAST_6_ABLATION_BOTH_RECIPE, config="fast")
+FAST_6_ABLATION_REFINEMENT_RECIPE = replace(
+    FAST_6_ABLATION_BOTH_RECIPE, scene=FAST_5_RECIPE.scene, augment=FAST_5_RECIPE.augment,
+)
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
     "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
@@ -250,7 +278,9 @@ RECIPES = {
     "compact-general-stream-2": COMPACT_GENERAL_STREAM_2_RECIPE,
     "compact-general-stream-3": COMPACT_GENERAL_STREAM_3_RECIPE, "fast": FAST_RECIPE,
     "fast-2": FAST_2_RECIPE, "fast-3": FAST_3_RECIPE, "fast-4": FAST_4_RECIPE,
-    "fast-5": FAST_5_RECIPE, "default": Recipe(),
+    "fast-5": FAST_5_RECIPE, "fast-6": FAST_6_RECIPE, "fast-6-ablation-both": FAST_6_ABLATION_BOTH_RECIPE,
+    "fast-6-ablation-textures": FAST_6_ABLATION_TEXTURES_RECIPE,
+    "fast-6-ablation-refinement": FAST_6_ABLATION_REFINEMENT_RECIPE, "default": Recipe(),
 }
 
 
@@ -469,6 +499,7 @@ def window_predictions(
         iters,
         initial_motion_state=initial_motion_state,
         all_predictions=all_predictions,
+        images=(left.flatten(0, 1), right.flatten(0, 1)) if network.refinement is not None else None,
     )
 
 
@@ -795,11 +826,16 @@ def _recipe_changes(saved: object, recipe: Recipe) -> list[str] | None:
 
 def _load_initial_weights(network: BiDAStereoNet, init: str) -> None:
     """Fine-tuning start: the stereo part of a checkpoint of the same configuration, or the
-    float32 weights of a finished run's folder (its ``checkpoint.pt``)."""
+    float32 weights of a finished run's folder (its ``checkpoint.pt``). A network with an edge
+    refinement may start from one without: the stage keeps its fresh weights, which start as the
+    identity (its last layer is zero)."""
     from .weights import RAFT_PREFIX, load_into, read_checkpoint
 
     state = _finished_run(init)["network"] if Path(init).is_dir() else read_checkpoint(init)
     stereo = {k: v for k, v in state.items() if not k.startswith(RAFT_PREFIX)}
+    if network.refinement is not None and not any(k.startswith(REFINEMENT_PREFIX) for k in stereo):
+        fresh = network.state_dict()
+        stereo.update({k: v for k, v in fresh.items() if k.startswith(REFINEMENT_PREFIX)})
     load_into({"stereo": network}, stereo, f"initial checkpoint {init!r}")
 
 

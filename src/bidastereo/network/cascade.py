@@ -18,6 +18,7 @@ from ..ops import convex_upsample, resize, resize_flow
 from ..typing import Features
 from .alignment import TripleFrameCorrelation, align_neighbours
 from .encoder import ResidualEncoder
+from .refinement import EdgeRefinement
 from .update import MotionPropagationUpdate
 
 
@@ -25,8 +26,8 @@ from .update import MotionPropagationUpdate
 class CascadeOutput:
     """What one window's refinement produces (sequence tensors are ``[b * T, ...]``)."""
 
-    disparity_flow: Tensor  # [bT, 1, H, W] signed x flow of the last iteration (disparity = -x)
-    predictions: tuple[Tensor, ...]  # every iteration's [bT, 1, H, W], only if asked for
+    disparity_flow: Tensor  # [bT, 1, H, W] signed x flow of the last iteration, refined if configured (disparity = -x)
+    predictions: tuple[Tensor, ...]  # every iteration's [bT, 1, H, W] (then the refined one), only if asked for
     motion_state_1_16: Tensor  # [bT, 48, h16, w16] motion state at the end of the coarsest (1/16) stage
 
 
@@ -50,6 +51,7 @@ class BiDAStereoNet(nn.Module):
         stereo = config.stereo
         self.fnet = ResidualEncoder(stereo.encoder, "instance", last_stride=1, shortcut_always=True)
         self.update_block = MotionPropagationUpdate(stereo)
+        self.refinement = EdgeRefinement(stereo.refinement) if stereo.refinement is not None else None
 
     def encode(
         self, images: Float[Tensor, "batch 3 height width"]
@@ -71,6 +73,7 @@ class BiDAStereoNet(nn.Module):
         *,
         initial_motion_state: Float[Tensor, "batch_frames state height//4 width//4"] | None = None,
         all_predictions: bool = False,
+        images: tuple[Float[Tensor, "batch_frames 3 full_height full_width"], Float[Tensor, "batch_frames 3 full_height full_width"]] | None = None,
     ) -> CascadeOutput:
         """The cascade over ``config.stereo.scales``: ``iters`` iterations at the finest scale,
         ``iters // 2`` at each coarser one (released: 1/16 -> 1/8 -> 1/4).
@@ -78,7 +81,11 @@ class BiDAStereoNet(nn.Module):
         Features are ``[b * T, C, h4, w4]``, flows ``[b * (T - 1), 2, h4, w4]`` (1/4-res pixels).
         ``initial_motion_state`` (``[bT, state, h, w]`` at the coarsest scale) replaces the
         learned initial state there, for a caller that carries state between windows.
+        ``images`` (the padded left and right frames ``[bT, 3, H, W]`` in ``[0, 255]``) feed the
+        edge refinement; a network configured with one needs them.
         """
+        if self.refinement is not None and images is None:
+            raise ValueError("this network has an edge refinement (config.stereo.refinement): refine() needs images=(left, right)")
         scales = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames)
         full_size = (4 * left_features.shape[-2], 4 * left_features.shape[-1])
         predictions: list[Tensor] | None = [] if all_predictions else None
@@ -96,7 +103,12 @@ class BiDAStereoNet(nn.Module):
             upsampled, state = self._run_scale(scale, count, disparity, state, frames, predictions, full_size)
             if index == 0:
                 state_coarsest = state  # what a carrying caller starts the next window from
-        return CascadeOutput(upsampled[:, :1], tuple(predictions or ()), state_coarsest)
+        final = upsampled[:, :1]
+        if self.refinement is not None:
+            final = -self.refinement(-final, *images)
+            if predictions is not None:
+                predictions.append(final)
+        return CascadeOutput(final, tuple(predictions or ()), state_coarsest)
 
     def _run_scale(
         self,
