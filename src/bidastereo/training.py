@@ -260,13 +260,13 @@ PHOTO_AUGMENT = {**FAST_5_RECIPE.augment, "defocus": 0.15, "motion_blur": 0.15, 
 #: a Xeon with AMX, where a step took 0.7x fp32's time).
 #: ``bidastereo train runs/fast-6 --recipe fast-6`` (docs/training.md).
 FAST_6_RECIPE = replace(
-    FAST_5_RECIPE, config="fast+refinement", steps=1200, seed=950_000, init="weights/fast-5-step1800.safetensors",
+    FAST_5_RECIPE, config="fast+refinement", steps=900, seed=950_000, init="weights/fast-5-step1800.safetensors",
     scene=PHOTO_SCENE, augment=PHOTO_AUGMENT, precision="bf16",
 )
 #: Its ablation: three short stretches from the same weights on the same clip seeds (960,000),
 #: with both levers, the photographic data alone (no refinement), and the refinement alone
 #: (``fast-5``'s procedural data), so that a benchmark can say which lever paid.
-FAST_6_ABLATION_BOTH_RECIPE = replace(FAST_6_RECIPE, steps=150, seed=960_000)
+FAST_6_ABLATION_BOTH_RECIPE = replace(FAST_6_RECIPE, steps=100, seed=960_000)
 FAST_6_ABLATION_TEXTURES_RECIPE = replace(FAST_6_ABLATION_BOTH_RECIPE, config="fast")
 FAST_6_ABLATION_REFINEMENT_RECIPE = replace(
     FAST_6_ABLATION_BOTH_RECIPE, scene=FAST_5_RECIPE.scene, augment=FAST_5_RECIPE.augment,
