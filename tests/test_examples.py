@@ -30,12 +30,13 @@ EXPECTED = {
     "many_videos.py": "out2",
     "live_camera.py": "(at the end)",
     "own_rig.py": "on the left image's pixels",
+    "adapt_to_footage.py": "the original is unchanged",
 }
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
 def test_the_example_runs(name: str, tmp_path: Path):
-    arguments = [str(tmp_path / "out")] if name in ("embed_predict.py", "many_videos.py", "own_rig.py") else []
+    arguments = [str(tmp_path / "out")] if name in ("embed_predict.py", "many_videos.py", "own_rig.py", "adapt_to_footage.py") else []
     environment = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     if name == "many_videos.py":
         environment["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # a local instance must use loopback only

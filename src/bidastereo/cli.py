@@ -9,6 +9,7 @@
 * ``demo``: the quick-start synthetic clip, predicted with ``bidastereo-compact``, scored and pictured (offline);
 * ``synth``: a procedural stereo clip with exact ground truth;
 * ``train``: train or fine-tune the stereo network in a run folder (resumable).
+* ``adapt``: fine-tune a checkpoint on the user's own stereo footage, without ground truth (resumable; ``docs/adaptation.md``).
 * ``rectify``: rectify stereo frames with a calibration file (``docs/calibration.md``);
 * ``export-onnx``: one window of a checkpoint's stereo network as an ONNX graph (``docs/export.md``).
 
@@ -595,6 +596,102 @@ def _export_card(path: str | None) -> dict:
     return card
 
 
+# --------------------------------------------------------------------------------- adapt
+def adapt(arguments: argparse.Namespace) -> int:
+    """``bidastereo adapt``: fine-tune a checkpoint on unlabeled stereo footage and write the
+    adapted weights, with a card, atomically (docs/adaptation.md)."""
+    import shutil
+
+    from .adaptation import AdaptOptions
+    from .io import open_stereo
+    from .model import StereoVideoModel
+    from .training import CHECKPOINT_NAME
+
+    out = Path(arguments.out)
+    if out.suffix.lower() != ".safetensors":
+        raise InputError(f"--out '{out}' must be a .safetensors file (the adapted weights)")
+    check_output_path(out, overwrite=arguments.overwrite)
+    run_folder = Path(arguments.run_dir) if arguments.run_dir else out.with_name(out.name + ".run")
+    options = AdaptOptions(**{
+        name: getattr(arguments, name) for name in ADAPT_OPTIONS if getattr(arguments, name) is not None
+    } | ({"crop": tuple(arguments.crop)} if arguments.crop else {}))  # fmt: skip
+    files = calibration_files(arguments.calibration)
+    reader = open_stereo(
+        arguments.left, arguments.right, calibration=(files[0] if len(files) == 1 else tuple(files)) if files else None,
+        alpha=arguments.alpha,
+    )  # fmt: skip
+    if arguments.threads:
+        torch.set_num_threads(arguments.threads)
+    device = arguments.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    model = StereoVideoModel.from_pretrained(arguments.checkpoint, flow=arguments.flow, device=resolve_device(device))
+    if model.flow.name == "raft":
+        raise InputError(
+            "the adapted file holds the stereo network only, without RAFT, so a model with flow 'raft' cannot be saved "
+            "adapted; pass --flow dis"
+        )
+    if (run_folder / CHECKPOINT_NAME).exists():
+        print(f"resuming the adaptation run in '{run_folder}'", file=sys.stderr)
+    started = time.perf_counter()
+    adapted = model.adapt(
+        reader, steps=arguments.steps, minutes=arguments.minutes, options=options, folder=run_folder,
+        progress=progress_bar_wanted() and not arguments.no_progress,
+    )  # fmt: skip
+    card = adapted.metadata["adaptation"]
+    card["base_checkpoint"] = str(arguments.checkpoint)
+    card["footage"]["names"] = [str(arguments.left)] + ([str(arguments.right)] if arguments.right else [])
+    card["footage"]["calibration"] = files
+    adapted.save(out, overwrite=arguments.overwrite)
+    if not arguments.run_dir:
+        shutil.rmtree(run_folder, ignore_errors=True)
+    losses = card["losses"]
+    first, last = (losses[0], losses[-1]) if losses else ({}, {})
+    print(
+        f"adapted '{arguments.checkpoint}' on {card['footage']['frames']} frames for {card['steps']} steps "
+        f"({time.perf_counter() - started:.0f} s); photometric loss {first.get('photometric', math.nan):.4f} -> "
+        f"{last.get('photometric', math.nan):.4f}; wrote '{out}' (use it with predict --checkpoint)"
+    )
+    return 0
+
+
+#: ``AdaptOptions`` fields that ``bidastereo adapt`` sets from options of the same name.
+ADAPT_OPTIONS = (
+    "photometric", "proxy", "smoothness", "temporal", "anchor", "learning_rate", "frames", "iters", "seed", "precision",
+    "max_frames",
+)
+
+
+def add_adapt_arguments(run: argparse.ArgumentParser) -> None:
+    """The options of ``adapt``."""
+    run.add_argument("left", help="left frame folder, left video, or a side-by-side video")
+    run.add_argument("right", nargs="?", help="right frame folder or right video (none for side-by-side)")
+    run.add_argument("--checkpoint", required=True, help=f"weights to start from: a file or a name ({', '.join(list_pretrained())})")
+    run.add_argument("--out", required=True, metavar="ADAPTED.safetensors", help="the adapted weights (written at the end)")
+    limits = run.add_argument_group("length (default 200 steps; with both, the first reached ends it)")
+    limits.add_argument("--steps", type=positive_integer, help="optimisation steps")
+    limits.add_argument("--minutes", type=positive_number, help="minutes of training (over every session of a resumed run)")
+    run.add_argument(
+        "--run-dir", metavar="DIR",
+        help="run folder: checkpoints every 25 steps, train.log; kept (default: OUT.run, removed once OUT is written)",
+    )
+    weights = run.add_argument_group("loss weights (docs/adaptation.md; defaults: AdaptOptions)")
+    for name in ("photometric", "proxy", "smoothness", "temporal", "anchor"):
+        weights.add_argument(f"--{name}", type=non_negative_number, metavar="W")
+    run.add_argument("--learning-rate", type=positive_number, help="AdamW's constant learning rate (default 2e-5)")
+    run.add_argument("--frames", type=positive_integer, help="frames of a training clip (default 5)")
+    run.add_argument("--crop", type=frame_size, metavar="HxW", help="training crop, multiples of 32 (default: the checkpoint's training size)")
+    run.add_argument("--iters", type=even_iterations, help="refinement iterations (default: the checkpoint's, else 8)")
+    run.add_argument("--seed", type=int, help="crop seed (default 0): the same seed and threads give the same file")
+    run.add_argument("--precision", choices=PRECISIONS, help="autocast type (default fp32)")
+    run.add_argument("--max-frames", type=positive_integer, help="frames read from the footage (default 300)")
+    run.add_argument("--flow", choices=registered_flow_backends(), help="flow backend (default: the checkpoint's)")
+    add_rectification_options(run)
+    run.add_argument("--device", help="cpu, cuda, cuda:1 (default: CUDA, else CPU; not MPS)")
+    run.add_argument("--threads", type=positive_integer, help="torch CPU threads")
+    run.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(command=adapt)
+
+
 def add_synth_arguments(make: argparse.ArgumentParser) -> None:
     make.add_argument("out", metavar="OUT", help="output folder (left/, right/, disparity/, occluded/)")
     make.add_argument("--frames", type=positive_integer, default=20, help="clip length (default 20)")
@@ -689,7 +786,7 @@ def positive_integer(text: str) -> int:
 
 # --------------------------------------------------------------------------------- parser and main
 def build_parser() -> argparse.ArgumentParser:
-    """The ``bidastereo`` argument parser with its nine commands (the module's docstring lists them)."""
+    """The ``bidastereo`` argument parser with its ten commands (the module's docstring lists them)."""
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="diagnostics on stderr (-vv: more)")
     parser = argparse.ArgumentParser(
@@ -712,6 +809,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_synth_arguments(commands.add_parser("synth", parents=[common], help="a synthetic stereo clip with ground truth"))
     add_train_arguments(commands.add_parser("train", parents=[common], help="train or fine-tune the stereo network"))
+    add_adapt_arguments(
+        commands.add_parser("adapt", parents=[common], help="fine-tune a checkpoint on your own footage, no ground truth")
+    )
     add_rectify_arguments(commands.add_parser("rectify", parents=[common], help="rectify frames with a calibration"))
     add_export_arguments(commands.add_parser("export-onnx", parents=[common], help="one network window as ONNX"))
     return parser

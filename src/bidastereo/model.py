@@ -18,7 +18,9 @@ import logging
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -39,7 +41,17 @@ from .schedule import Schedule
 from .settings import DEFAULT_SETTINGS, check_settings, resolve_settings
 from .streaming import WindowOptions, run_schedule
 from .typing import Disparity, DisparityVideo, FramePairs, Video
-from .weights import RAFT_PREFIX, TrainedMetadata, load_into, read_checkpoint_with_metadata, recommended_problems
+from .weights import (
+    RAFT_PREFIX,
+    TrainedMetadata,
+    load_into,
+    read_checkpoint_with_metadata,
+    recommended_problems,
+    save_trained_weights,
+)
+
+if TYPE_CHECKING:
+    from .adaptation import AdaptOptions
 
 __all__ = [
     "DEFAULT_SETTINGS",
@@ -55,6 +67,10 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 ProgressCallback = Callable[[int, "int | None"], None]
+#: Steps of :meth:`StereoVideoModel.adapt` given neither steps nor minutes.
+DEFAULT_ADAPT_STEPS = 200
+#: Refinement iterations of an adaptation when neither the options nor the checkpoint give them.
+DEFAULT_ADAPT_ITERS = 8
 
 @dataclass(frozen=True)
 class DisparityResult:
@@ -448,6 +464,82 @@ class StereoVideoModel:
         )
         return OnlineStream(plan, self.network, backend, self.device, options)
 
+    # ----------------------------------------------------------------------------- adaptation
+    def adapt(
+        self,
+        left: Video | FramePairs,
+        right: Video | None = None,
+        *,
+        steps: int | None = None,
+        minutes: float | None = None,
+        crop: tuple[int, int] | None = None,
+        progress: bool | ProgressCallback | None = None,
+        options: AdaptOptions | None = None,
+        folder: str | os.PathLike[str] | None = None,
+    ) -> StereoVideoModel:
+        """A new model fine-tuned on unlabeled stereo frames; this one is left as it is.
+
+        ``left``/``right``: anything :meth:`predict` takes (a calibrated, rectified reader
+        included); the first ``options.max_frames`` frames are read. The losses need no ground
+        truth: photometric reconstruction, OpenCV SGBM's confident disparities, edge-aware
+        smoothness, temporal consistency along the flow and an anchor to this model's own output,
+        weighed by ``options`` (:class:`bidastereo.adaptation.AdaptOptions`; docs/adaptation.md).
+        ``steps`` (default 200 when ``minutes`` is not given either) or ``minutes`` of training
+        end it; ``crop`` ``(height, width)`` overrides ``options.crop``. ``folder``: the run folder
+        (checkpoints, log), resumed exactly when it holds this run; ``None``: a temporary one.
+        ``progress``: ``True`` for a bar, or a callable ``(steps_done, total_or_None)``.
+
+        The new model keeps this one's flow backend, device and recommended settings, runs on the
+        PyTorch engine, and records the run in ``metadata["adaptation"]``: the base network's
+        hash, the footage's hash and size (never its frames), the options and the losses over
+        time. The same footage, options, seed and threads give the same weights.
+        """
+        from .adaptation import AdaptOptions, adapt_network, prepare_footage  # training's modules: imported when used
+
+        options = options or AdaptOptions()
+        if crop is not None:
+            options = replace(options, crop=crop)
+        for name, value, kind in (("steps", steps, int), ("minutes", minutes, (int, float))):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, kind) or not 0 < value < float("inf")):
+                raise InputError(f"{name} must be a positive number, got {value!r}")
+        if steps is None and minutes is None:
+            steps = DEFAULT_ADAPT_STEPS
+        iters = options.iters or self.recommended.get("iters") or DEFAULT_ADAPT_ITERS
+        recipe = self.metadata.get("recipe")
+        trained_size = (recipe["height"], recipe["width"]) if isinstance(recipe, dict) and {"height", "width"} <= recipe.keys() else None
+
+        def anchor(left_views, right_views) -> Tensor:
+            return self.predict(left_views, right_views, iters=iters).disparity
+
+        footage = prepare_footage(stereo_pairs(left, right), anchor, options, training_size=trained_size)
+        report = _progress_reporter(progress, steps, unit="step", description="adapting")
+        try:
+            adapted = adapt_network(
+                self.network, self.flow, footage, options, iters=iters, steps=steps, minutes=minutes, folder=folder,
+                device=self.device, on_step=lambda record: report(record["step"]),
+            )  # fmt: skip
+        finally:
+            report(None)
+        logger.info("adapted for %d steps in %.0f s of training", adapted.card["steps"], adapted.seconds)
+        card = adapted.card | ({"earlier_adaptation": self.metadata["adaptation"]} if "adaptation" in self.metadata else {})
+        metadata = {**self.metadata, "adaptation": card}
+        return StereoVideoModel(
+            adapted.network, self.raft, flow=self.flow, device=self.device, recommended=self.recommended, metadata=metadata
+        )
+
+    def save(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+        """Write the stereo network as fp16 ``.safetensors`` with this model's flow backend name,
+        recommended settings and metadata (an adaptation's card included), atomically; an
+        existing file is refused unless ``overwrite``. :meth:`from_pretrained` loads it.
+
+        The file holds no RAFT, so a model whose flow is ``"raft"`` cannot be saved: adapt or
+        build it with another backend (``flow="dis"``).
+        """
+        return save_trained_weights(
+            path, self.network, flow=self.flow.name, recommended=self.recommended, metadata=self.metadata,
+            overwrite=overwrite,
+        )  # fmt: skip
+
     def _settings(
         self,
         iters: int | None,
@@ -500,14 +592,16 @@ def _config_differences(found: BiDAStereoConfig, given: BiDAStereoConfig, limit:
     return shown + (f"; and {len(different) - limit} more" if len(different) > limit else "")
 
 
-def _progress_reporter(progress: bool | ProgressCallback | None, total: int | None) -> Callable[[int | None], None]:
-    """A function called with the frames done so far, and with None once at the end."""
+def _progress_reporter(
+    progress: bool | ProgressCallback | None, total: int | None, *, unit: str = "frame", description: str = "disparity"
+) -> Callable[[int | None], None]:
+    """A function called with the frames (or steps) done so far, and with None once at the end."""
     if progress is None or progress is False:
         return lambda done: None
     if progress is True:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=total, unit="frame", desc="disparity")
+        bar = tqdm(total=total, unit=unit, desc=description)
 
         def update(done: int | None) -> None:
             if done is None:

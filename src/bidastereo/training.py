@@ -19,6 +19,7 @@ what ``carry_state=True`` gives it at inference.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
@@ -60,6 +61,8 @@ CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "train.log"
 RECIPE_NAME = "recipe.json"
 BEST_NAME = "best.pt"
+#: The learning-rate schedules of a recipe.
+SCHEDULES = ("one-cycle", "constant")
 REFINEMENT_PREFIX = "refinement."  # the edge refinement's keys in a stereo state dict
 
 
@@ -72,7 +75,7 @@ def _tuples(options: dict) -> dict:
 class Recipe:
     """Everything that decides a training run's result (saved with it, checked on resume)."""
 
-    config: str = "compact"  # "compact", "fast", "official", or a path to a JSON of BiDAStereoConfig.to_dict()
+    config: str = "compact"  # "compact", "fast", "official", or a path to a JSON of BiDAStereoConfig.to_dict() (a note for a Trainer handed its network)
     steps: int = 3000
     batch_size: int = 1
     frames: int = 5
@@ -82,6 +85,7 @@ class Recipe:
     learning_rate: float = 4e-4
     weight_decay: float = 1e-5
     warmup: float = 0.05  # fraction of the steps the one-cycle schedule spends rising
+    schedule: str = "one-cycle"  # the learning rate: "one-cycle" (rise, then linear decay) or "constant" (steps then only say where to stop)
     clip_grad: float = 1.0
     loss_gamma: float = 0.9
     edge_weight: float = 0.0  # extra loss weight of pixels within 2 px of a ground-truth disparity jump of > 1 px
@@ -100,6 +104,7 @@ class Recipe:
     validate_every: int = 250
     checkpoint_every: int = 50
     init: str | None = None  # a checkpoint to fine-tune from (any that from_pretrained reads)
+    objective: dict = field(default_factory=dict)  # options of a non-default objective (adaptation's)
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "frames", "height", "width", "validation_clips", "validate_every", "checkpoint_every"):
@@ -124,6 +129,8 @@ class Recipe:
                 raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
         if not 0 < self.warmup < 1:
             raise InputError(f"warmup must be a fraction in (0, 1), got {self.warmup}")
+        if self.schedule not in SCHEDULES:
+            raise InputError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         unknown = set(self.scene) - set(SceneOptions.__dataclass_fields__)
         if unknown:
             raise InputError(f"unknown scene options {sorted(unknown)}; known: {sorted(SceneOptions.__dataclass_fields__)}")
@@ -292,6 +299,9 @@ class Batch:
     right: Tensor
     disparity: Tensor
     valid: Tensor  # bool, where the ground truth is supervised
+
+    def to(self, device: torch.device) -> Batch:
+        return Batch(*(t.to(device) for t in (self.left, self.right, self.disparity, self.valid)))
 
 
 # ----------------------------------------------------------------------------- data
@@ -462,10 +472,11 @@ def sequence_loss(
     return loss
 
 
-def _flows(backend: FlowBackend, right: Tensor) -> tuple[Tensor, Tensor]:
-    """Flows of every consecutive pair of each clip: ``[B * (T - 1), 2, H/4, W/4]`` twice."""
+def clip_flows(backend: FlowBackend, frames: Tensor) -> tuple[Tensor, Tensor]:
+    """``(forward, backward)`` flows (:mod:`bidastereo.flow`'s convention) of every consecutive
+    pair of each clip of ``frames`` ``[B, T, 3, H, W]``: ``[B * (T - 1), 2, H/4, W/4]`` each."""
     forwards, backwards = [], []
-    for clip in right:
+    for clip in frames:
         pairs = list(range(clip.shape[0] - 1))
         result = backend.compute(clip, pairs)
         forward, backward = check_flow_output(backend, result, len(pairs), *clip.shape[-2:], clip.device)
@@ -487,7 +498,7 @@ def window_predictions(
     """Run the network on clips ``[B, T, 3, H, W]`` (flows from the frozen backend)."""
     frames = left.shape[1]
     with torch.no_grad():
-        forward, backward = _flows(backend, right)
+        forward, backward = clip_flows(backend, right)
     features = network.encode(torch.cat([left.flatten(0, 1), right.flatten(0, 1)]))
     left_features, right_features = features.chunk(2)
     return network.refine(
@@ -517,6 +528,18 @@ def batch_loss(network: BiDAStereoNet, backend: FlowBackend, batch: Batch, recip
     second_window = slice(recipe.frames - recipe.overlap, recipe.clip_frames)
     second, _, epe = _window_loss(network, backend, batch, second_window, recipe, initial_motion_state=initial)
     return (first + second) / 2, epe
+
+
+def supervised_objective(
+    network: BiDAStereoNet, backend: FlowBackend, batch: Batch, recipe: Recipe
+) -> tuple[Tensor, dict[str, float]]:
+    """The default objective of a :class:`Trainer`: :func:`batch_loss`, and the EPE it logs."""
+    loss, epe = batch_loss(network, backend, batch, recipe)
+    return loss, {"epe": epe}
+
+
+#: What a :class:`Trainer` minimises: ``(network, backend, batch, recipe) -> (loss, measures to log)``.
+Objective = Callable[[BiDAStereoNet, FlowBackend, object, Recipe], tuple[Tensor, dict[str, float]]]
 
 
 def _window_loss(network, backend, batch: Batch, frames: slice, recipe: Recipe, *, initial_motion_state=None):
@@ -549,10 +572,28 @@ class TrainingState:
 
 
 class Trainer:
-    """One training run in ``folder``: builds or resumes it, then steps, validates and checkpoints."""
+    """One training run in ``folder``: builds or resumes it, then steps, validates and checkpoints.
 
-    def __init__(self, recipe: Recipe, folder: str | os.PathLike[str], *, device: torch.device | str = "cpu", data=None) -> None:
+    The defaults train on the recipe's data with the supervised loss. Fine-tuning without ground
+    truth (:mod:`bidastereo.adaptation`) gives its own ``data`` (anything with ``batch(step)``
+    returning a batch with ``to(device)``), ``objective``, starting ``network`` (copied: the one
+    given is not changed) and flow ``backend``.
+    """
+
+    def __init__(
+        self,
+        recipe: Recipe,
+        folder: str | os.PathLike[str],
+        *,
+        device: torch.device | str = "cpu",
+        data=None,
+        objective: Objective = supervised_objective,
+        network: BiDAStereoNet | None = None,
+        backend: FlowBackend | None = None,
+    ) -> None:
         self.recipe = recipe
+        self.objective = objective
+        self._initial_network = network
         self.folder = Path(folder)
         self.device = torch.device(device)
         if self.device.type == "mps":
@@ -563,15 +604,17 @@ class Trainer:
         if recipe.precision == "fp16" and self.device.type != "cuda":  # its loss scaler is CUDA's
             raise InputError(f"training in precision 'fp16' needs a CUDA device (got {self.device.type}); use 'bf16' or 'fp32'")
         autocast(recipe.precision, self.device)  # fail now, not at the first step
-        self.config = recipe.model_config()
+        self.config = network.config if network is not None else recipe.model_config()
         if recipe.precision == "bf16" and self.device.type == "cpu" and recipe.frames < self.config.stereo.gru_kernel:
             logger.warning(
                 "bf16 on CPU with %d-frame windows: oneDNN's backward of the %d-tap temporal convolutions gives "
                 "non-finite gradients on windows shorter than the kernel; such steps are skipped (use --frames %d or fp32)",
                 recipe.frames, self.config.stereo.gru_kernel, self.config.stereo.gru_kernel,
             )
-        raft = self._frozen_raft() if recipe.flow == "raft" else None
-        self.backend = create_flow_backend(recipe.flow, raft=raft, device=self.device)
+        if backend is None:
+            raft = self._frozen_raft() if recipe.flow == "raft" else None
+            backend = create_flow_backend(recipe.flow, raft=raft, device=self.device)
+        self.backend = backend
         self.data = data if data is not None else self._data()
         self.validation = validation_batches(recipe) if recipe.data == "synthetic" else []
         # fp16 needs loss scaling (its range is narrow); bf16 and fp32 do not.
@@ -598,19 +641,25 @@ class Trainer:
 
     def _new_state(self) -> TrainingState:
         torch.manual_seed(self.recipe.seed)
-        network = BiDAStereoNet(self.config)
-        if self.recipe.init:
-            _load_initial_weights(network, self.recipe.init)
+        if self._initial_network is not None:
+            network = copy.deepcopy(self._initial_network)
+        else:
+            network = BiDAStereoNet(self.config)
+            if self.recipe.init:
+                _load_initial_weights(network, self.recipe.init)
         network.to(self.device).train()
         optimizer = torch.optim.AdamW(network.parameters(), lr=self.recipe.learning_rate, weight_decay=self.recipe.weight_decay, eps=1e-8)
-        scheduler = torch.optim.lr_scheduler.OneCycleLR(
-            optimizer,
-            self.recipe.learning_rate,
-            total_steps=self.recipe.steps + 1,
-            pct_start=self.recipe.warmup,
-            cycle_momentum=False,
-            anneal_strategy="linear",
-        )
+        if self.recipe.schedule == "constant":
+            scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+        else:
+            scheduler = torch.optim.lr_scheduler.OneCycleLR(
+                optimizer,
+                self.recipe.learning_rate,
+                total_steps=self.recipe.steps + 1,
+                pct_start=self.recipe.warmup,
+                cycle_momentum=False,
+                anneal_strategy="linear",
+            )
         return TrainingState(0, network, optimizer, scheduler)
 
     def _resume_or_start(self) -> TrainingState:
@@ -667,11 +716,10 @@ class Trainer:
     def step(self) -> dict[str, float]:
         """One optimisation step on the batch of the current step number."""
         state, recipe = self.state, self.recipe
-        batch = self.data.batch(state.step)
-        batch = Batch(*(t.to(self.device) for t in (batch.left, batch.right, batch.disparity, batch.valid)))
+        batch = self.data.batch(state.step).to(self.device)
         state.network.train()
         with autocast(recipe.precision, self.device):
-            loss, epe = batch_loss(state.network, self.backend, batch, recipe)
+            loss, measures = self.objective(state.network, self.backend, batch, recipe)
         if not torch.isfinite(loss) and not self.scaler.is_enabled():  # fp16's scaler skips such a step itself
             raise FloatingPointError(f"training loss became {float(loss.detach())} at step {state.step}; lower the learning rate")
         state.optimizer.zero_grad(set_to_none=True)
@@ -686,7 +734,7 @@ class Trainer:
         self.scaler.update()
         state.scheduler.step()
         state.step += 1
-        record = {"loss": float(loss.detach()), "epe": epe, "grad_norm": float(grad_norm), "lr": state.scheduler.get_last_lr()[0]}
+        record = {"loss": float(loss.detach()), **measures, "grad_norm": float(grad_norm), "lr": state.scheduler.get_last_lr()[0]}
         if not finite:
             record["skipped"] = True
             logger.warning("step %d: non-finite gradient, update skipped", state.step)
@@ -707,8 +755,15 @@ class Trainer:
                 errors.append(_epe(output.disparity_flow, batch.disparity.to(self.device), batch.valid.to(self.device)))
         return float(np.mean(errors))
 
-    def run(self, *, progress: bool = True, until: Callable[[], bool] | None = None) -> TrainingState:
-        """Train to ``recipe.steps`` (or until ``until()`` is true), checkpointing as it goes."""
+    def run(
+        self,
+        *,
+        progress: bool = True,
+        until: Callable[[], bool] | None = None,
+        on_step: Callable[[dict], None] | None = None,
+    ) -> TrainingState:
+        """Train to ``recipe.steps`` (or until ``until()`` is true), checkpointing as it goes;
+        ``on_step(record)`` sees each step's log record once it is written."""
         self.folder.mkdir(parents=True, exist_ok=True)
         recipe_text = json.dumps(asdict(self.recipe), indent=2) + "\n"
         write_bytes_atomically(self.folder / RECIPE_NAME, recipe_text.encode(), overwrite=True)
@@ -730,10 +785,12 @@ class Trainer:
                                 torch.save(state.network.state_dict(), best.temporary_path)
                     log.write(json.dumps(record) + "\n")
                     log.flush()
+                    if on_step is not None:
+                        on_step(record)
                     if state.step % recipe.checkpoint_every == 0 or state.step == recipe.steps:
                         self.save()
                     bar.update(1)
-                    bar.set_postfix(loss=f"{record['loss']:.3f}", epe=f"{record['epe']:.2f}", val=f"{last_validation:.2f}")
+                    bar.set_postfix(loss=f"{record['loss']:.3f}", epe=f"{record.get('epe', math.nan):.2f}", val=f"{last_validation:.2f}")
         finally:
             bar.close()
         return state
@@ -777,9 +834,12 @@ def _progress_bar(enabled: bool, total: int, initial: int):
 
 
 def _comparable(recipe: Recipe) -> dict:
-    """The recipe fields that decide the result (how often to log or checkpoint does not)."""
+    """The recipe fields that decide the result (how often to log or checkpoint does not, nor,
+    with a constant learning rate, the step to stop at: such a run resumes to more steps)."""
     fields = asdict(recipe)
     fields.pop("checkpoint_every")
+    if recipe.schedule == "constant":
+        fields.pop("steps")
     return fields
 
 

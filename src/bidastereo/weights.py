@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import struct
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -370,7 +371,18 @@ def save_trained_weights(
             f"cannot save the network as {dtype}: {len(overflowing)} tensors hold NaN or infinite values "
             f"(or values beyond the range of {dtype}): {_listing(overflowing)}"
         )
-    return write_bytes_atomically(path, save(tensors, metadata=header), overwrite=overwrite)
+    return write_bytes_atomically(path, _canonical_header(save(tensors, metadata=header)), overwrite=overwrite)
+
+
+def _canonical_header(data: bytes) -> bytes:
+    """The same ``.safetensors`` bytes with the header's keys sorted: safetensors writes the
+    metadata in a hash map's order, which changes from call to call, so that the same network
+    and metadata would otherwise not give the same file."""
+    (size,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8 : 8 + size])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the format pads the header with spaces to 8 bytes
+    return struct.pack("<Q", len(text)) + text + data[8 + size :]
 
 
 def _json(value: object, name: str) -> str:
