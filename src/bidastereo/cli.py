@@ -676,7 +676,7 @@ def add_adapt_arguments(run: argparse.ArgumentParser) -> None:
     weights = run.add_argument_group("loss weights (docs/adaptation.md; defaults: AdaptOptions)")
     for name in ("photometric", "proxy", "smoothness", "temporal", "anchor"):
         weights.add_argument(f"--{name}", type=non_negative_number, metavar="W")
-    run.add_argument("--learning-rate", type=positive_number, help="AdamW's constant learning rate (default 2e-5)")
+    run.add_argument("--learning-rate", type=positive_number, help="AdamW's constant learning rate (default 1e-4)")
     run.add_argument("--frames", type=positive_integer, help="frames of a training clip (default 5)")
     run.add_argument("--crop", type=frame_size, metavar="HxW", help="training crop, multiples of 32 (default: the checkpoint's training size)")
     run.add_argument("--iters", type=even_iterations, help="refinement iterations (default: the checkpoint's, else 8)")

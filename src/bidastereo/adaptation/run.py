@@ -71,7 +71,7 @@ class AdaptOptions:
     smoothness: float = 0.05
     temporal: float = 0.05
     anchor: float = 0.05
-    learning_rate: float = 2e-5
+    learning_rate: float = 1e-4
     frames: int = 5
     iters: int | None = None
     crop: tuple[int, int] | None = None
