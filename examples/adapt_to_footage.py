@@ -18,7 +18,7 @@ import numpy as np
 from bidastereo import StereoVideoModel
 from bidastereo.adaptation import AdaptOptions
 from bidastereo.metrics import flow_consistency_from_frames, photometric_error
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 
 
 def scores(model: StereoVideoModel, left: np.ndarray, right: np.ndarray) -> str:

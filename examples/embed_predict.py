@@ -15,7 +15,7 @@ import numpy as np
 
 from bidastereo import StereoVideoModel
 from bidastereo.io import colorize_disparity, write_npy_disparity, write_rgb_png
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 
 FOCAL_PX, BASELINE_M = 120.0, 0.1  # your camera: focal length in pixels, baseline in metres
 

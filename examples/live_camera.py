@@ -19,7 +19,7 @@ import numpy as np
 
 from bidastereo import StereoVideoModel
 from bidastereo.io import VideoWriter
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 
 
 def synthetic_camera(folder: Path, frames: int = 12) -> str:

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from bidastereo import StereoVideoModel
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 
 
 def frames(count: int, chunk: int = 8) -> Iterator[tuple[np.ndarray, np.ndarray]]:

@@ -1,4 +1,4 @@
-"""Many videos: one :class:`bidastereo.jobs.PredictionJob` per video, run on a Ray cluster
+"""Many videos: one :class:`bidastereo.apps.jobs.PredictionJob` per video, run on a Ray cluster
 (``bidastereo predict-many`` from Python), or one after another in this process without Ray.
 
 Run ``python examples/many_videos.py [OUT]``: it writes three small synthetic clips, makes a job
@@ -12,8 +12,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from bidastereo.jobs import OutputOptions, PredictionJob, run_prediction
-from bidastereo.synthetic import SceneOptions, generate_clip, save_clip
+from bidastereo.apps.jobs import OutputOptions, PredictionJob, run_prediction
+from bidastereo.training.synthetic import SceneOptions, generate_clip, save_clip
 
 
 def main(root: Path) -> None:
@@ -29,7 +29,7 @@ def main(root: Path) -> None:
             )  # fmt: skip
         )
     if importlib.util.find_spec("ray") is not None:  # pip install "bidastereo[ray]"
-        from bidastereo.distributed import ClusterOptions, run_jobs, summary_table
+        from bidastereo.apps.distributed import ClusterOptions, run_jobs, summary_table
 
         print(summary_table(run_jobs(jobs, ClusterOptions(num_cpus=2))))  # a local instance, loopback only
     else:

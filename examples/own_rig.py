@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 
 from bidastereo import StereoVideoModel
-from bidastereo.calibration import StereoCalibration, write_calibration
+from bidastereo.geometry.calibration import StereoCalibration, write_calibration
 from bidastereo.io import open_stereo, write_npy_disparity, write_rgb_png
-from bidastereo.rectification_check import measure_rectification
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.geometry.rectification_check import measure_rectification
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 
 HEIGHT, WIDTH, BASELINE_M = 128, 160, 0.12
 

@@ -23,6 +23,7 @@ from api_snapshot import (
     INTERNAL_MODULES,
     canonical_keys,
     describe_constant,
+    import_public_modules,
     is_type_alias,
     parameters,
     public_module_names,
@@ -264,7 +265,7 @@ def _text(doc: str) -> list[str]:
 
 
 def render() -> str:
-    modules = {name: importlib.import_module(name) for name in public_module_names()}
+    modules = import_public_modules()
     canonical = canonical_keys(modules)
     lines = [HEADER, "Modules: " + ", ".join(f"[`{name}`](#{name})" for name in modules) + ".", ""]
     lines += ["Not public: names with a leading underscore, and these modules:", ""]

@@ -1,7 +1,9 @@
 """The public API of bidastereo as data, the checked-in snapshot of it, and how the two differ.
 
 What is public (docs/api-policy.md): the package ``bidastereo`` and each of its modules and
-subpackages one level down whose name has no leading underscore, except ``INTERNAL_MODULES``;
+subpackages one level down whose name has no leading underscore, except ``INTERNAL_MODULES`` and
+the ``LAYER_FOLDERS``, whose modules are recorded under the paths they had before they moved there
+(``bidastereo._MOVED_MODULES``: those paths keep working, deprecated, until 0.4);
 in each of them, the names in ``__all__`` or, in a module without one, the names it defines (not
 imports) without a leading underscore. Recorded for each name: functions with their parameters
 (name, kind, default, annotation) and return annotation; classes with their bases, constructor,
@@ -28,6 +30,7 @@ import re
 import sys
 import types
 import typing
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -47,6 +50,13 @@ INTERNAL_MODULES = {
     "streaming": "the engine behind predict and stream",
 }
 
+#: Folders of the package's layers (docs/README.md, "Layout") that hold modules and export nothing
+#: themselves. Until 0.4 their modules are public under their old paths, one level down
+#: (``bidastereo._MOVED_MODULES``); ``training`` is a layer and a public module (its loop's names).
+LAYER_FOLDERS = ("apps", "geometry", "inference")
+#: Where the names of a module that is not one level down are documented, besides the moved ones.
+REEXPORTED_MODULES = {"bidastereo.training.loop": "bidastereo.training"}
+
 #: Dunder methods that are part of a class's interface.
 PUBLIC_DUNDERS = frozenset({"__call__", "__iter__", "__len__", "__getitem__", "__contains__", "__enter__", "__exit__"})
 
@@ -61,15 +71,28 @@ _SIMPLE = (str, int, float, bool, type(None))
 
 
 def public_module_names() -> list[str]:
-    """``bidastereo`` and its public modules, as they are installed now."""
+    """``bidastereo`` and its public modules, as they are installed now (moved ones at their old paths)."""
     import bidastereo
 
-    found = [
-        f"bidastereo.{info.name}"
-        for info in pkgutil.iter_modules(bidastereo.__path__)
-        if not info.name.startswith("_") and info.name not in INTERNAL_MODULES
-    ]
+    names = [info.name for info in pkgutil.iter_modules(bidastereo.__path__) if info.name not in LAYER_FOLDERS]
+    names += [old.removeprefix("bidastereo.") for old in bidastereo._MOVED_MODULES]
+    found = [f"bidastereo.{name}" for name in names if not name.startswith("_") and name not in INTERNAL_MODULES]
     return ["bidastereo", *sorted(found)]
+
+
+def import_public_modules() -> dict[str, types.ModuleType]:
+    """The public modules by name, imported; a moved module's old path without its DeprecationWarning."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "the module bidastereo", DeprecationWarning)
+        return {name: importlib.import_module(name) for name in public_module_names()}
+
+
+def documented_module(name: str) -> str:
+    """The module path that names defined in module ``name`` are recorded under."""
+    import bidastereo
+
+    old_paths = {new: old for old, new in bidastereo._MOVED_MODULES.items()} | REEXPORTED_MODULES
+    return old_paths.get(name, name)
 
 
 def defined_names(module: types.ModuleType) -> list[str]:
@@ -118,7 +141,9 @@ def type_text(annotation: object) -> str:
     if origin is not None:
         return f"{type_text(origin)}[{', '.join(type_text(argument) for argument in arguments)}]"
     if isinstance(annotation, type):
-        return annotation.__qualname__ if annotation.__module__ == "builtins" else f"{annotation.__module__}.{annotation.__qualname__}"
+        if annotation.__module__ == "builtins":
+            return annotation.__qualname__
+        return f"{documented_module(annotation.__module__)}.{annotation.__qualname__}"
     return repr(annotation)
 
 
@@ -221,6 +246,7 @@ def canonical_keys(modules: dict[str, types.ModuleType]) -> dict[int, str]:
         value = getattr(modules[places[0][0]], places[0][1])
         home = getattr(value, "__module__", None) if not isinstance(value, dict) else None
         if home is not None:
+            home = documented_module(home)
             candidates = [place for place in places if home == place[0] or home.startswith(place[0] + ".")]
         else:
             candidates = [place for place in places if place[1] in defined_names(modules[place[0]])]
@@ -234,7 +260,7 @@ def snapshot() -> dict[str, object]:
 
     A public module that fails to import raises here: the snapshot, and the test, fail with it.
     """
-    modules = {name: importlib.import_module(name) for name in public_module_names()}
+    modules = import_public_modules()
     canonical = canonical_keys(modules)
     api: dict[str, dict[str, object]] = {}
     for module_name, module in modules.items():

@@ -1,4 +1,4 @@
-"""A stereo rig that is not rectified, ray-cast with exact geometry (the world of bidastereo.raycast).
+"""A stereo rig that is not rectified, ray-cast with exact geometry (the world of bidastereo.training.raycast).
 
 Known intrinsics with a little radial distortion, and a right camera rotated by a few degrees and
 offset: every pixel of each view is a ray through the distorted lens (``cv2.undistortPoints``
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from bidastereo import raycast
-from bidastereo.calibration import StereoCalibration
+from bidastereo.training import raycast
+from bidastereo.geometry.calibration import StereoCalibration
 
 HEIGHT, WIDTH = 240, 320
 FOCAL = 300.0

@@ -24,9 +24,9 @@ from bidastereo.adaptation.losses import (
     warp_right_to_left,
 )
 from bidastereo.adaptation.proxy import disparity_range, left_right_consistent, proxy_labels
-from bidastereo.cli import main
+from bidastereo.apps.cli import main
 from bidastereo.errors import CheckpointError, InputError
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 from bidastereo.weights import read_trained_metadata
 
 
@@ -220,7 +220,7 @@ def test_footage_too_short_too_small_or_without_texture_gets_one_clear_error(cli
 # ----------------------------------------------------------------------------- bidastereo adapt
 @pytest.fixture(scope="module")
 def clip_folders(tmp_path_factory, clip) -> Path:
-    from bidastereo.synthetic import save_clip
+    from bidastereo.training.synthetic import save_clip
 
     folder = tmp_path_factory.mktemp("footage")
     save_clip(clip, folder)

@@ -7,7 +7,7 @@ from api_docs import DOCS, REGENERATE, raised_errors, render
 
 from bidastereo import StereoVideoModel, ops
 from bidastereo.io import write_png16_disparity
-from bidastereo.schedule import make_schedule
+from bidastereo.inference.schedule import make_schedule
 
 
 def test_the_checked_in_reference_is_current():

@@ -22,6 +22,7 @@ def stored():
     return json.loads(SNAPSHOT.read_text(encoding="utf-8"))
 
 
+@pytest.mark.filterwarnings("ignore:the module bidastereo:DeprecationWarning")  # moved modules' old paths
 def test_every_public_module_of_the_snapshot_imports(stored):
     for name in stored["modules"]:
         importlib.import_module(name)  # an ImportError fails the test with its reason

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bidastereo.augmentation import AugmentOptions, augment_views, crop_clip, render_size
+from bidastereo.training.augmentation import AugmentOptions, augment_views, crop_clip, render_size
 from bidastereo.errors import InputError
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bidastereo.calibration import (
+from bidastereo.geometry.calibration import (
     StereoCalibration,
     read_calibration,
     read_kalibr_calibration,
@@ -18,7 +18,7 @@ from bidastereo.calibration import (
     write_calibration,
 )
 from bidastereo.errors import InputError, OutputExistsError, ReadError
-from bidastereo.rectification import Rectification
+from bidastereo.geometry.rectification import Rectification
 from rig_helpers import rig_calibration, write_kalibr, write_middlebury, write_ros
 
 

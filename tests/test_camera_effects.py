@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bidastereo.augmentation import AugmentOptions, _disc_kernel, _line_kernel, augment_views
+from bidastereo.training.augmentation import AugmentOptions, _disc_kernel, _line_kernel, augment_views
 from bidastereo.errors import InputError
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 
 EFFECTS = {
     "defocus": dict(defocus=1.0),

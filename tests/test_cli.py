@@ -3,7 +3,7 @@ before any work with one line on stderr, interrupted runs leave complete files a
 
 Runs that need real numbers go through ``python -m bidastereo`` on a tiny synthetic clip (3 frames
 of 40x48, ``--window 2 --iters 2 --flow dis``: two windows). Checks of the command's handling
-(resize, 16-bit range, refused input) call :func:`bidastereo.cli.main` in-process with a fake
+(resize, 16-bit range, refused input) call :func:`bidastereo.apps.cli.main` in-process with a fake
 model, which costs no network run and proves the model is never built before the checks.
 """
 
@@ -23,7 +23,9 @@ import numpy as np
 import pytest
 import torch
 
-from bidastereo import StereoVideoModel, cli
+from bidastereo import StereoVideoModel
+
+from bidastereo.apps import cli
 from bidastereo.io import (
     VideoWriter,
     disparity_to_point_cloud,
@@ -589,4 +591,4 @@ def test_python_dash_m_and_the_console_script_run_cli_main():
     import bidastereo.__main__ as module
 
     assert module.main is cli.main
-    assert entry_points(group="console_scripts")["bidastereo"].value == "bidastereo.cli:main"
+    assert entry_points(group="console_scripts")["bidastereo"].value == "bidastereo.apps.cli:main"

@@ -12,10 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-from bidastereo import StereoVideoModel, cli
-from bidastereo.calibration import read_calibration, write_calibration
+from bidastereo import StereoVideoModel
+
+from bidastereo.apps import cli
+from bidastereo.geometry.calibration import read_calibration, write_calibration
 from bidastereo.io import read_ply, read_rgb_image, write_rgb_png
-from bidastereo.rectification import Rectification
+from bidastereo.geometry.rectification import Rectification
 from rig_helpers import RenderedRig, render_rig, rectified_disparity
 from test_rectification import inside_surfaces
 

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from bidastereo import cli
-from bidastereo.evaluation import FRAME_METRIC_COLUMNS
+from bidastereo.apps import cli
+from bidastereo.training.evaluation import FRAME_METRIC_COLUMNS
 from bidastereo.io import VideoWriter, write_npy_disparity
 from bidastereo.metrics import flow_consistency_from_frames, photometric_error
 

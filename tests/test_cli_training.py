@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 from model_helpers import tiny_config
 
-from bidastereo import StereoVideoModel, cli
+from bidastereo import StereoVideoModel
+
+from bidastereo.apps import cli
 from bidastereo.io import open_stereo, read_npy_disparity
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 from bidastereo.training import COMPACT_RECIPE, Recipe
 from bidastereo.weights import read_trained_metadata
 
@@ -81,7 +83,7 @@ def test_train_bad_options_fail_before_any_step(tmp_path, capsys, extra, message
 # step KILL_AT is logged, the last checkpoint (and best.pt) is that of step KILL_AT - 1.
 _KILLED_TRAIN = """
 import os, signal, sys
-from bidastereo import cli
+from bidastereo.apps import cli
 from bidastereo.training import Trainer
 
 original = Trainer.step

@@ -1,4 +1,4 @@
-"""``bidastereo.distributed`` without a cluster: importing it without Ray, manifests, and the
+"""``bidastereo.apps.distributed`` without a cluster: importing it without Ray, manifests, and the
 segment plan that makes a long video split across workers equal one sequential run.
 
 The tests that run a Ray cluster are in ``test_distributed_ray.py``.
@@ -15,12 +15,12 @@ import pytest
 import torch
 from model_helpers import random_clip, tiny_model
 
-from bidastereo import cli
-from bidastereo.distributed import Job, Segment, plan_segments, read_manifest
+from bidastereo.apps import cli
+from bidastereo.apps.distributed import Job, Segment, plan_segments, read_manifest
 from bidastereo.errors import InputError, ReadError
 from bidastereo.io import StereoFrameFolders, write_rgb_png
-from bidastereo.jobs import NetworkSettings, PredictionJob
-from bidastereo.schedule import make_schedule, plan
+from bidastereo.apps.jobs import NetworkSettings, PredictionJob
+from bidastereo.inference.schedule import make_schedule, plan
 
 #: Runs Python with ``ray`` unimportable, as in an installation without the extra.
 WITHOUT_RAY = "import sys; sys.modules['ray'] = None\n"
@@ -33,14 +33,14 @@ def run_python(code: str) -> subprocess.CompletedProcess[str]:
 # --------------------------------------------------------------------------------- without Ray
 def test_the_library_and_its_cli_do_not_import_ray():
     result = run_python(
-        "import sys, bidastereo, bidastereo.cli, bidastereo.distributed\n"
+        "import sys, bidastereo, bidastereo.apps.cli, bidastereo.apps.distributed\n"
         "assert 'ray' not in sys.modules, 'ray was imported'\n"
     )
     assert result.returncode == 0, result.stderr
 
 
 NOT_INSTALLED = (
-    'bidastereo.distributed runs on Ray, which is not installed: pip install ".[ray]" in a checkout of bidastereo '
+    'bidastereo.apps.distributed runs on Ray, which is not installed: pip install ".[ray]" in a checkout of bidastereo '
     "(the ray extra)"
 )
 
@@ -49,13 +49,13 @@ def test_running_without_ray_is_one_clear_error(tmp_path: Path):
     manifest = tmp_path / "jobs.csv"
     manifest.write_text("left,right,out\nsbs.mp4,,out\n")
     result = run_python(
-        WITHOUT_RAY + "from bidastereo import cli\n"
+        WITHOUT_RAY + "from bidastereo.apps import cli\n"
         f"raise SystemExit(cli.main(['predict-many', {str(manifest)!r}, '--checkpoint', 'bidastereo-compact']))\n"
     )
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [f"bidastereo: error: {NOT_INSTALLED}"]
     api = run_python(
-        WITHOUT_RAY + "from pathlib import Path\nfrom bidastereo.distributed import Job, predict_many\n"
+        WITHOUT_RAY + "from pathlib import Path\nfrom bidastereo.apps.distributed import Job, predict_many\n"
         "predict_many([Job(Path('l'), Path('r'), Path('o'))], 'bidastereo-compact')\n"
     )
     assert f"RayNotInstalledError: {NOT_INSTALLED}" in api.stderr
@@ -63,7 +63,7 @@ def test_running_without_ray_is_one_clear_error(tmp_path: Path):
 
 def test_options_are_checked_before_any_cluster_starts():
     with pytest.raises(InputError, match="depth and point clouds need focal"):
-        from bidastereo.distributed import predict_many
+        from bidastereo.apps.distributed import predict_many
 
         predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", depth=True)
     with pytest.raises(InputError, match="iters must be an even integer >= 2, got 3"):
@@ -182,7 +182,7 @@ def test_segments_equal_the_unsplit_carry_free_run_bit_for_bit(name: str, window
 
 
 def test_a_segment_whose_input_is_shorter_or_longer_than_planned_is_refused(tmp_path: Path):
-    from bidastereo.jobs import _pairs_of as _segment_pairs
+    from bidastereo.apps.jobs import _pairs_of as _segment_pairs
 
     left, right = tmp_path / "left", tmp_path / "right"
     left.mkdir()
@@ -201,8 +201,8 @@ def test_a_segment_whose_input_is_shorter_or_longer_than_planned_is_refused(tmp_
 
 def test_predict_json_records_segments_only_where_they_change_the_values():
     """Segments restart a carried motion state; with carry_state off they change nothing."""
-    from bidastereo.distributed import _extra_settings
-    from bidastereo.jobs import NetworkSettings, PredictionJob
+    from bidastereo.apps.distributed import _extra_settings
+    from bidastereo.apps.jobs import NetworkSettings, PredictionJob
 
     job = PredictionJob(Path("left"), Path("right"), Path("out"), "bidastereo-compact")
     assert _extra_settings(job, 500) == {}  # bidastereo-compact recommends carry_state=False
@@ -229,7 +229,7 @@ class FakeCluster:
 
 
 def test_workers_hold_a_gpu_each_by_default_where_the_cluster_has_gpus():
-    from bidastereo.distributed import _gpus_per_task, _workers_that_fit
+    from bidastereo.apps.distributed import _gpus_per_task, _workers_that_fit
 
     gpus, cpus = {"CPU": 16.0, "GPU": 2.0}, {"CPU": 16.0}
     assert _gpus_per_task(None, [gpu_job(None)], gpus) == 1.0
@@ -245,8 +245,8 @@ def test_workers_hold_a_gpu_each_by_default_where_the_cluster_has_gpus():
 
 
 def test_a_worker_runs_on_its_own_gpu_never_on_one_it_does_not_hold(monkeypatch: pytest.MonkeyPatch):
-    from bidastereo import distributed
-    from bidastereo.distributed import _device_on_worker, _PredictionWorker
+    from bidastereo.apps import distributed
+    from bidastereo.apps.distributed import _device_on_worker, _PredictionWorker
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert _device_on_worker(None, [3]) == "cuda"  # Ray shows the worker its GPU 3 as cuda:0
@@ -263,7 +263,7 @@ def test_a_worker_runs_on_its_own_gpu_never_on_one_it_does_not_hold(monkeypatch:
 
 
 def test_gpus_per_task_is_auto_on_the_command_line_and_the_summary_names_each_jobs_device():
-    from bidastereo.distributed import JobResult, summary_table
+    from bidastereo.apps.distributed import JobResult, summary_table
 
     parser = cli.build_parser()
     common = ["predict-many", "jobs.csv", "--checkpoint", "bidastereo-compact"]

@@ -1,4 +1,4 @@
-"""``bidastereo.distributed`` on a local Ray cluster: 2 CPUs, loopback only, started once for the
+"""``bidastereo.apps.distributed`` on a local Ray cluster: 2 CPUs, loopback only, started once for the
 session (``local_cluster``), a tiny random network saved as a checkpoint (tests/model_helpers.py).
 
 Every job's output folder is compared with what ``bidastereo predict`` writes for that input,
@@ -24,8 +24,8 @@ import torch
 from requirements import skip_unless_required
 from model_helpers import tiny_model
 
-from bidastereo import cli
-from bidastereo.distributed import Job, JobResult, predict_many
+from bidastereo.apps import cli
+from bidastereo.apps.distributed import Job, JobResult, predict_many
 from bidastereo.errors import InputError
 from bidastereo.io import VideoWriter, read_pfm, write_rgb_png
 from bidastereo.weights import save_trained_weights
@@ -41,7 +41,7 @@ def ray_cluster() -> Iterator[object]:
     """The local cluster: started before anything imports ray (it must be, to stay on loopback)."""
     if importlib.util.find_spec("ray") is None:
         skip_unless_required('Ray is not installed (pip install -e ".[test,ray]")', "BIDASTEREO_REQUIRE_RAY")
-    from bidastereo.distributed import local_cluster
+    from bidastereo.apps.distributed import local_cluster
 
     with local_cluster(num_cpus=2, object_store_memory=100 * 2**20):
         import ray

@@ -1,4 +1,4 @@
-"""ONNX export of one window, and the onnxruntime engine (bidastereo.export, bidastereo.engines).
+"""ONNX export of one window, and the onnxruntime engine (bidastereo.export, bidastereo.inference.engines).
 
 Each export takes minutes (the iterations are unrolled), so the graphs are exported once per
 session: the tiny network's through :func:`export_onnx` (dynamic and static), the tiny and the
@@ -25,7 +25,7 @@ from model_helpers import random_clip, tiny_model
 from requirements import skip_unless_required
 
 from bidastereo import BiDAStereoConfig, CheckpointError, InputError, OutputExistsError, ReadError, ShapeError, StereoVideoModel
-from bidastereo.cli import main
+from bidastereo.apps.cli import main
 from bidastereo.weights import save_trained_weights
 
 ONNX_MISSING = any(importlib.util.find_spec(name) is None for name in ("onnx", "onnxruntime", "onnxscript"))
@@ -52,7 +52,7 @@ def tiny_export(tmp_path_factory: pytest.TempPathFactory):
 def onnx_cache(tmp_path_factory: pytest.TempPathFactory, tiny_export) -> Iterator[Path]:
     """The module's cache folder (``$BIDASTEREO_CACHE``), holding the tiny graph under the engine's key
     for it (one export less); ``bidastereo-compact``'s is exported by the engine on first use."""
-    from bidastereo.engines import OnnxRuntimeEngine
+    from bidastereo.inference.engines import OnnxRuntimeEngine
 
     folder = tmp_path_factory.mktemp("cache")
     key = OnnxRuntimeEngine(tiny_model().network, cache=folder).key(2)

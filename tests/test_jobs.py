@@ -1,4 +1,4 @@
-"""``bidastereo.jobs``: a job is checked before any work, writes what ``predict`` writes, and a
+"""``bidastereo.apps.jobs``: a job is checked before any work, writes what ``predict`` writes, and a
 resume after ``kill -9`` restarts where the run stopped, with files equal to an uninterrupted run's
 bit for bit, for both values of ``carry_state``.
 
@@ -23,7 +23,7 @@ import torch
 
 from bidastereo import StereoVideoModel
 from bidastereo.errors import BiDAStereoError
-from bidastereo.jobs import (
+from bidastereo.apps.jobs import (
     MOTION_STATE_FOLDER,
     NetworkSettings,
     OutputOptions,
@@ -31,8 +31,8 @@ from bidastereo.jobs import (
     restart_segment,
     run_prediction,
 )
-from bidastereo.schedule import make_schedule, plan
-from bidastereo.synthetic import SceneOptions, generate_clip, save_clip
+from bidastereo.inference.schedule import make_schedule, plan
+from bidastereo.training.synthetic import SceneOptions, generate_clip, save_clip
 
 FRAMES = 40
 #: The windows of every run here: given, so that the frame arithmetic holds for any shipped file.

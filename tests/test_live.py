@@ -11,12 +11,14 @@ import numpy as np
 import pytest
 from model_helpers import tiny_model
 
-from bidastereo import StereoVideoModel, cli
+from bidastereo import StereoVideoModel
+
+from bidastereo.apps import cli
 from bidastereo.errors import ReadError
 from bidastereo.io import VideoWriter
-from bidastereo.jobs import NetworkSettings
-from bidastereo.live import LiveJob, LiveStereo, camera_source, run_live
-from bidastereo.online import OnlineStream
+from bidastereo.apps.jobs import NetworkSettings
+from bidastereo.apps.live import LiveJob, LiveStereo, camera_source, run_live
+from bidastereo.inference.online import OnlineStream
 
 FRAMES, FPS, HEIGHT, WIDTH = 30, 100.0, 40, 48
 

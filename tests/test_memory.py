@@ -136,8 +136,8 @@ def test_the_streaming_caches_hold_only_the_frames_they_keep():
     """Features, flows and motion states kept for the next window are copied out of the batches
     they were computed in, which would otherwise stay alive with them."""
     from bidastereo.ops import Padding
-    from bidastereo.schedule import make_schedule
-    from bidastereo.streaming import WindowOptions, _WindowRunner
+    from bidastereo.inference.schedule import make_schedule
+    from bidastereo.inference.streaming import WindowOptions, _WindowRunner
 
     model = tiny_model()
     left, right = random_clip(frames=6, height=64, width=64)

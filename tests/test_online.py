@@ -14,8 +14,8 @@ from model_helpers import CountingFlow, random_clip, tiny_model
 from bidastereo.errors import InputError, ShapeError
 from bidastereo.flow import FlowBackend, RAFTFlow
 from bidastereo.ops import Padding
-from bidastereo.schedule import make_schedule
-from bidastereo.streaming import WindowOptions, run_schedule
+from bidastereo.inference.schedule import make_schedule
+from bidastereo.inference.streaming import WindowOptions, run_schedule
 
 
 def pushed(live, left, right):

@@ -17,7 +17,7 @@ import pytest
 
 from bidastereo import BiDAStereoConfig, StereoVideoModel, list_pretrained
 from bidastereo.metrics import sequence_metrics
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 from bidastereo.training import TEST_SEED
 
 

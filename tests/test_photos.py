@@ -12,10 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import bidastereo.photos as photos
+import bidastereo.training.photos as photos
 from bidastereo.errors import InputError
-from bidastereo.photos import PHOTO_SETS, TEST_PHOTOS, TRAINING_PHOTOS, load_photos, missing_photos, photo_texture
-from bidastereo.synthetic import SceneOptions, _flat, generate_clip
+from bidastereo.training.photos import PHOTO_SETS, TEST_PHOTOS, TRAINING_PHOTOS, load_photos, missing_photos, photo_texture
+from bidastereo.training.synthetic import SceneOptions, _flat, generate_clip
 from test_synthetic import _warp_right_to_left
 from requirements import skip_unless_required
 

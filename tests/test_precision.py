@@ -16,7 +16,9 @@ import pytest
 import torch
 from hypothesis import given, settings
 
-from bidastereo import InputError, RAFTFlow, cli
+from bidastereo import InputError, RAFTFlow
+
+from bidastereo.apps import cli
 from bidastereo.network import RAFT
 from bidastereo.network.raft import CorrelationPyramid
 from bidastereo.ops import banded_correlation, bilinear_sample, convex_upsample, local_correlation
@@ -304,7 +306,7 @@ def test_reduced_precision_on_cuda_sums_its_products_in_float32(monkeypatch: pyt
 
 
 def test_predict_runs_its_windows_in_the_calls_arithmetic(monkeypatch: pytest.MonkeyPatch):
-    from bidastereo import streaming
+    from bidastereo.inference import streaming
 
     calls = []
 

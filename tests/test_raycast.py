@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bidastereo.errors import InputError
-from bidastereo.raycast import RaycastOptions, generate_scene_clip
+from bidastereo.training.raycast import RaycastOptions, generate_scene_clip
 from test_synthetic import _warp_right_to_left
 
 SMALL = RaycastOptions(height=64, width=96, frames=3, noise=0.0)

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from bidastereo import DisparityResult
-from bidastereo.calibration import StereoCalibration, read_calibration, write_calibration
+from bidastereo.geometry.calibration import StereoCalibration, read_calibration, write_calibration
 from bidastereo.errors import InputError, ShapeError
 from bidastereo.io import RectifiedStereo, open_stereo, write_rgb_png
-from bidastereo.rectification import Rectification, estimate_rectification
+from bidastereo.geometry.rectification import Rectification, estimate_rectification
 from model_helpers import tiny_model
 from rig_helpers import (
     HEIGHT,

@@ -13,9 +13,9 @@ from requirements import skip_unless_required
 
 from bidastereo.errors import InputError
 from bidastereo.io import open_stereo
-from bidastereo.rectification import Rectification
-from bidastereo.rectification_check import MAX_MEDIAN_DY, check_rectification, measure_rectification
-from bidastereo.synthetic import QUICK_START, SceneOptions, generate_clip
+from bidastereo.geometry.rectification import Rectification
+from bidastereo.geometry.rectification_check import MAX_MEDIAN_DY, check_rectification, measure_rectification
+from bidastereo.training.synthetic import QUICK_START, SceneOptions, generate_clip
 from rig_helpers import render_rig, rotation
 
 DEMO = Path(__file__).resolve().parents[2] / "shared" / "real-demo"

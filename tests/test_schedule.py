@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bidastereo.errors import InputError
-from bidastereo.schedule import (
+from bidastereo.inference.schedule import (
     OfficialSchedule,
     OnlineSchedule,
     Schedule,

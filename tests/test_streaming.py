@@ -17,8 +17,8 @@ from bidastereo.errors import BiDAStereoError
 from bidastereo.flow import FlowBackend, RAFTFlow
 from bidastereo.network import CascadeOutput
 from bidastereo.ops import Padding
-from bidastereo.schedule import make_schedule, plan
-from bidastereo.streaming import WindowOptions, run_schedule
+from bidastereo.inference.schedule import make_schedule, plan
+from bidastereo.inference.streaming import WindowOptions, run_schedule
 
 
 @pytest.mark.golden

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bidastereo.errors import InputError, OutputExistsError
-from bidastereo.synthetic import QUICK_START, SceneOptions, generate_clip, save_clip
+from bidastereo.training.synthetic import QUICK_START, SceneOptions, generate_clip, save_clip
 
 EXACT = dict(photometric=False, noise=0.0)  # views differ only by geometry
 
@@ -85,7 +85,7 @@ def test_curved_surfaces_are_not_planes_and_stay_in_range():
 
 
 def test_a_curved_right_view_solves_its_fixed_point():
-    from bidastereo.synthetic import _make_scene
+    from bidastereo.training.synthetic import _make_scene
 
     options = SceneOptions(height=96, width=128, frames=2, curved=1.0)
     layers = [layer for layer in _make_scene(np.random.default_rng(5), options) if layer.bump]

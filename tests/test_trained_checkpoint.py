@@ -21,7 +21,9 @@ from safetensors.torch import load_file, save_file
 
 from model_helpers import random_clip, tiny_config
 
-from bidastereo import BiDAStereoConfig, StereoVideoModel, cli, hub
+from bidastereo import BiDAStereoConfig, StereoVideoModel, hub
+
+from bidastereo.apps import cli
 from bidastereo import model as model_module
 from bidastereo.errors import CheckpointError, InputError, OutputExistsError
 from bidastereo.io import write_rgb_png

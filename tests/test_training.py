@@ -11,7 +11,7 @@ from model_helpers import tiny_config
 
 from bidastereo.errors import CheckpointError, InputError, ShapeError
 from bidastereo.network import BiDAStereoNet
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 from bidastereo.training import (
     CHECKPOINT_NAME,
     LOG_NAME,
@@ -217,7 +217,7 @@ def test_fine_tuning_starts_from_the_given_weights(tiny_recipe, tmp_path):
 
 # ----------------------------------------------------------------------------- the user's own data
 def _write_sequence(folder, frames=4, height=64, width=64, disparity_size=None, maps=None):
-    from bidastereo.synthetic import save_clip
+    from bidastereo.training.synthetic import save_clip
 
     clip = generate_clip(3, SceneOptions(height=height, width=width, frames=frames))
     save_clip(clip, folder)
@@ -328,7 +328,7 @@ def test_a_run_resumes_on_a_device_other_than_the_cpu(tiny_recipe, tmp_path):
 
 
 def test_a_checkpoint_on_cuda_saves_and_restores_the_gpus_generator(monkeypatch):
-    from bidastereo import training
+    from bidastereo.training import loop as training
 
     generators = {0: torch.tensor([1, 2], dtype=torch.uint8), 1: torch.tensor([3], dtype=torch.uint8)}
     restored = {}
@@ -351,7 +351,7 @@ def test_training_on_mps_is_refused_before_anything_runs(tiny_recipe, tmp_path):
 def test_a_non_finite_loss_under_loss_scaling_skips_the_step_and_lowers_the_scale(tiny_recipe, tmp_path, monkeypatch):
     """fp16 (CUDA only) scales its loss; an overflow there is the scaler's to skip, as after it. A CPU
     scaler stands in for CUDA's."""
-    from bidastereo import training
+    from bidastereo.training import loop as training
 
     trainer = Trainer(tiny_recipe, tmp_path)
     trainer.scaler = torch.amp.GradScaler("cpu", init_scale=1024.0)

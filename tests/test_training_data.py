@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from model_helpers import tiny_config
 
-from bidastereo import cli
+from bidastereo.apps import cli
 from bidastereo.errors import InputError
 from bidastereo.training import (
     COMPACT_GENERAL_RECIPE,
@@ -106,7 +106,7 @@ def test_export_now_writes_the_weights_of_an_unfinished_run(tmp_path, capsys):
 
 
 def test_resume_drops_a_log_line_cut_short_by_a_kill(tmp_path):
-    from bidastereo.training import _truncate_log
+    from bidastereo.training.loop import _truncate_log
 
     log = tmp_path / "train.log"
     log.write_text('{"step": 1, "loss": 2.0}\n{"step": 2, "loss": 1.5}\n{"step": 3, "lo')

@@ -25,6 +25,7 @@ if _os.environ.get("BIDASTEREO_TYPECHECK") == "1":
     # PEP 484's numeric tower: an int is a valid float (fps=30), a float a valid complex.
     _install_import_hook("bidastereo", "beartype.beartype(conf=beartype.BeartypeConf(is_pep484_tower=True))")
 
+from ._deprecation import moved_modules as _moved_modules
 from ._version import __version__
 from .config import BiDAStereoConfig, EncoderConfig, RAFTConfig, StereoConfig
 from .errors import (
@@ -41,6 +42,30 @@ from .flow import DISFlow, FlowBackend, RAFTFlow, register_flow_backend, registe
 from .hub import PRETRAINED, list_pretrained
 from .model import DisparityResult, StereoVideoModel
 
+#: The modules that moved into the layer folders (docs/README.md, "Layout") in 0.3, at their old
+#: paths: importable until 0.4, with a DeprecationWarning naming the new path.
+_MOVED_MODULES = {
+    "bidastereo.augmentation": "bidastereo.training.augmentation",
+    "bidastereo.calibration": "bidastereo.geometry.calibration",
+    "bidastereo.cli": "bidastereo.apps.cli",
+    "bidastereo.distributed": "bidastereo.apps.distributed",
+    "bidastereo.engines": "bidastereo.inference.engines",
+    "bidastereo.evaluation": "bidastereo.training.evaluation",
+    "bidastereo.inputs": "bidastereo.inference.inputs",
+    "bidastereo.jobs": "bidastereo.apps.jobs",
+    "bidastereo.live": "bidastereo.apps.live",
+    "bidastereo.online": "bidastereo.inference.online",
+    "bidastereo.outputs": "bidastereo.apps.outputs",
+    "bidastereo.photos": "bidastereo.training.photos",
+    "bidastereo.raycast": "bidastereo.training.raycast",
+    "bidastereo.rectification": "bidastereo.geometry.rectification",
+    "bidastereo.rectification_check": "bidastereo.geometry.rectification_check",
+    "bidastereo.schedule": "bidastereo.inference.schedule",
+    "bidastereo.settings": "bidastereo.inference.settings",
+    "bidastereo.streaming": "bidastereo.inference.streaming",
+    "bidastereo.synthetic": "bidastereo.training.synthetic",
+}
+_moved_modules(_MOVED_MODULES, since="0.3", removed_in="0.4")
 
 __all__ = [
     "PRETRAINED",

@@ -41,7 +41,7 @@ from .errors import CheckpointError, InputError, ReadError, ShapeError
 from .io.atomic import check_output_path, write_bytes_atomically
 from .network import BiDAStereoNet
 from .ops import Padding
-from .settings import check_settings, resolve_settings
+from .inference.settings import check_settings, resolve_settings
 
 if TYPE_CHECKING:  # the model module imports this package's engines, which import this module lazily
     from .model import StereoVideoModel

@@ -26,20 +26,20 @@ import torch
 from torch import Tensor
 
 from .config import BiDAStereoConfig
-from .engines import OnnxRuntimeEngine, make_engine
+from .inference.engines import OnnxRuntimeEngine, make_engine
 from .errors import CheckpointError, InputError
 from .flow import FlowBackend, create_flow_backend
 from .hub import resolve_checkpoint
-from .inputs import known_length, stereo_pairs
+from .inference.inputs import known_length, stereo_pairs
 from .io.frames import RectifiedStereo
 from .network import RAFT, BiDAStereoNet
-from .online import OnlineStream, run_online
+from .inference.online import OnlineStream, run_online
 from .ops import Padding
 from .precision import check_precision, resolve_precision
-from .rectification import RectifiedGeometry
-from .schedule import Schedule
-from .settings import DEFAULT_SETTINGS, check_settings, resolve_settings
-from .streaming import WindowOptions, run_schedule
+from .geometry.rectification import RectifiedGeometry
+from .inference.schedule import Schedule
+from .inference.settings import DEFAULT_SETTINGS, check_settings, resolve_settings
+from .inference.streaming import WindowOptions, run_schedule
 from .typing import Disparity, DisparityVideo, FramePairs, Video
 from .weights import (
     RAFT_PREFIX,

@@ -25,7 +25,7 @@ from bidastereo import StereoVideoModel
 from bidastereo.flow import DISFlow
 from bidastereo.io import read_rgb_image
 from bidastereo.ops import Padding
-from bidastereo.synthetic import SceneOptions, generate_clip
+from bidastereo.training.synthetic import SceneOptions, generate_clip
 
 CHECKPOINT = os.environ.get("BIDASTEREO_CHECKPOINT")
 DEMO = Path(__file__).resolve().parents[3] / "shared" / "real-demo" / "right"

@@ -22,9 +22,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..calibration import StereoCalibration, read_calibration
+from ..geometry.calibration import StereoCalibration, read_calibration
 from ..errors import InputError, ReadError, ShapeError
-from ..rectification import Rectification, RectifiedGeometry
+from ..geometry.rectification import Rectification, RectifiedGeometry
 from .atomic import PathLike
 from .images import FrameSize, bgr_to_rgb, check_frame_size, read_rgb_image, resize_frame
 

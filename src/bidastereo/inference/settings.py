@@ -9,7 +9,7 @@ from __future__ import annotations
 import operator
 from collections.abc import Mapping
 
-from .errors import InputError
+from ..errors import InputError
 from .schedule import Schedule, make_schedule
 
 #: The values of settings that neither the call nor the checkpoint gives. ``overlap``: None is

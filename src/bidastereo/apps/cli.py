@@ -33,10 +33,10 @@ from typing import get_args
 
 import torch
 
-from . import __version__
-from .engines import ENGINES
-from .errors import BiDAStereoError, InputError, OutputExistsError
-from .evaluation import (
+from .. import __version__
+from ..inference.engines import ENGINES
+from ..errors import BiDAStereoError, InputError, OutputExistsError
+from ..training.evaluation import (
     FORMAT_SUFFIXES,
     FRAME_METRIC_COLUMNS,
     find_frame_sequences,
@@ -46,19 +46,19 @@ from .evaluation import (
     score_frame_sequence,
     score_sequence,
 )
-from .flow import registered_flow_backends
-from .hub import list_pretrained
-from .io import AtomicFile
-from .io.atomic import check_output_path
-from .io.ground_truth import DisparityFormat
-from .io.images import FrameSize
+from ..flow import registered_flow_backends
+from ..hub import list_pretrained
+from ..io import AtomicFile
+from ..io.atomic import check_output_path
+from ..io.ground_truth import DisparityFormat
+from ..io.images import FrameSize
 from .jobs import NetworkSettings, OutputOptions, PredictionJob, prepare_prediction, run_prediction
-from .metrics import DEFAULT_MAX_FB_ERROR, DEFAULT_RELATIVE_FB_ERROR, aggregate_metrics
-from .model import resolve_device
+from ..metrics import DEFAULT_MAX_FB_ERROR, DEFAULT_RELATIVE_FB_ERROR, aggregate_metrics
+from ..model import resolve_device
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS
-from .precision import INFERENCE_PRECISIONS, PRECISIONS
-from .training import RECIPES
-from .weights import convert_checkpoint
+from ..precision import INFERENCE_PRECISIONS, PRECISIONS
+from ..training.loop import RECIPES
+from ..weights import convert_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -304,8 +304,8 @@ def output_options(arguments: argparse.Namespace) -> OutputOptions:
 def rectify(arguments: argparse.Namespace) -> int:
     """``bidastereo rectify``: the rectified frames (``OUT/left``, ``OUT/right``, PNG, named as the
     outputs of ``predict``) and the rectified rig's calibration (``OUT/calibration.yml``)."""
-    from .calibration import write_calibration
-    from .io import open_stereo, write_rgb_png
+    from ..geometry.calibration import write_calibration
+    from ..io import open_stereo, write_rgb_png
 
     files = calibration_files(arguments.calibration)
     reader = open_stereo(
@@ -351,8 +351,8 @@ def convert_weights(arguments: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------- export-onnx
 def export_onnx_command(arguments: argparse.Namespace) -> int:
     """``bidastereo export-onnx``: one window of a checkpoint's stereo network as an ONNX graph."""
-    from .export import export_onnx
-    from .model import StereoVideoModel
+    from ..export import export_onnx
+    from ..model import StereoVideoModel
 
     destination = Path(arguments.destination)
     check_output_path(destination, overwrite=arguments.overwrite)
@@ -488,9 +488,9 @@ def demo(arguments: argparse.Namespace) -> int:
     and write a picture (left frame, ground truth, prediction)."""
     import numpy as np
 
-    from .io import colorize_disparity, write_rgb_png
-    from .metrics import sequence_metrics
-    from .synthetic import QUICK_START, generate_clip, save_clip
+    from ..io import colorize_disparity, write_rgb_png
+    from ..metrics import sequence_metrics
+    from ..training.synthetic import QUICK_START, generate_clip, save_clip
 
     out = Path(arguments.out)
     clip = generate_clip(0, QUICK_START)
@@ -530,7 +530,7 @@ def add_demo_arguments(run: argparse.ArgumentParser) -> None:
 # --------------------------------------------------------------------------------- synth and train
 def synth(arguments: argparse.Namespace) -> int:
     """Write a procedural clip with its exact ground truth (``bidastereo.synthetic``)."""
-    from .synthetic import SceneOptions, generate_clip, save_clip
+    from ..training.synthetic import SceneOptions, generate_clip, save_clip
 
     height, width = arguments.size
     options = SceneOptions(height=height, width=width, frames=arguments.frames)
@@ -551,7 +551,7 @@ def train(arguments: argparse.Namespace) -> int:
     """Train (or resume, or fine-tune) in a run folder; optionally export the weights at the end."""
     from dataclasses import asdict
 
-    from .training import Recipe, Trainer, export_weights
+    from ..training.loop import Recipe, Trainer, export_weights
 
     base = RECIPES[arguments.recipe]
     changes = {name: getattr(arguments, name) for name in RECIPE_OPTIONS if getattr(arguments, name) is not None}
@@ -602,10 +602,10 @@ def adapt(arguments: argparse.Namespace) -> int:
     adapted weights, with a card, atomically (docs/adaptation.md)."""
     import shutil
 
-    from .adaptation import AdaptOptions
-    from .io import open_stereo
-    from .model import StereoVideoModel
-    from .training import CHECKPOINT_NAME
+    from ..adaptation import AdaptOptions
+    from ..io import open_stereo
+    from ..model import StereoVideoModel
+    from ..training.loop import CHECKPOINT_NAME
 
     out = Path(arguments.out)
     if out.suffix.lower() != ".safetensors":

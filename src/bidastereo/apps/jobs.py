@@ -53,22 +53,22 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._version import __version__
-from .errors import CheckpointError, InputError, ShapeError
-from .flow import registered_flow_backends
-from .hub import PRETRAINED, list_pretrained, packaged_checkpoint
-from .io import RectifiedStereo, StereoFrameFolders, StereoReader, open_stereo, remove_stale_temporaries
-from .io.atomic import write_bytes_atomically
-from .io.frames import StereoPair
-from .io.images import FrameSize, resize_frame
-from .model import StereoVideoModel, _progress_reporter, resolve_device, resolve_settings
+from .._version import __version__
+from ..errors import CheckpointError, InputError, ShapeError
+from ..flow import registered_flow_backends
+from ..hub import PRETRAINED, list_pretrained, packaged_checkpoint
+from ..io import RectifiedStereo, StereoFrameFolders, StereoReader, open_stereo, remove_stale_temporaries
+from ..io.atomic import write_bytes_atomically
+from ..io.frames import StereoPair
+from ..io.images import FrameSize, resize_frame
+from ..model import StereoVideoModel, _progress_reporter, resolve_device, resolve_settings
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, OutputOptions, PredictionWriter
-from .precision import INFERENCE_PRECISIONS, check_precision, resolve_precision
-from .rectification import estimate_rectification
-from .rectification_check import check_rectification
-from .schedule import Schedule, StreamSchedule, Window, plan
-from .settings import check_settings
-from .weights import TrainedMetadata, read_trained_metadata
+from ..precision import INFERENCE_PRECISIONS, check_precision, resolve_precision
+from ..geometry.rectification import estimate_rectification
+from ..geometry.rectification_check import check_rectification
+from ..inference.schedule import Schedule, StreamSchedule, Window, plan
+from ..inference.settings import check_settings
+from ..weights import TrainedMetadata, read_trained_metadata
 
 __all__ = [
     "KEPT_MOTION_STATES",

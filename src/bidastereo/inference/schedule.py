@@ -65,7 +65,7 @@ import operator
 from dataclasses import dataclass
 from typing import ClassVar, SupportsIndex
 
-from .errors import InputError
+from ..errors import InputError
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 from .photos import PHOTO_SETS, photo_texture
 
 
@@ -661,10 +661,10 @@ def save_clip(clip: SyntheticClip, folder: str | os.PathLike[str], *, overwrite:
     (``--mask folder/occluded`` leaves occluded pixels out). Existing files are an error unless
     ``overwrite``; the check covers every file before any is written.
     """
-    from .errors import OutputExistsError
-    from .io import write_npy_disparity, write_rgb_png
-    from .io.atomic import write_bytes_atomically
-    from .io.images import encode_png
+    from ..errors import OutputExistsError
+    from ..io import write_npy_disparity, write_rgb_png
+    from ..io.atomic import write_bytes_atomically
+    from ..io.images import encode_png
 
     folder = Path(folder)
     names = [f"frame_{t:06d}" for t in range(clip.left.shape[0])]

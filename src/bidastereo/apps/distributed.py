@@ -32,8 +32,8 @@ from typing import Any, Literal
 
 import torch
 
-from .errors import BiDAStereoError, InputError, ReadError
-from .io import remove_stale_temporaries
+from ..errors import BiDAStereoError, InputError, ReadError
+from ..io import remove_stale_temporaries
 from .jobs import (
     STREAM_WARMUP_WINDOWS,
     NetworkSettings,

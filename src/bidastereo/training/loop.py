@@ -35,17 +35,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .config import BiDAStereoConfig
-from .errors import CheckpointError, InputError, ShapeError
+from ..config import BiDAStereoConfig
+from ..errors import CheckpointError, InputError, ShapeError
 from .augmentation import AugmentOptions, augment_views, crop_clip, render_size
-from .flow import FlowBackend, create_flow_backend
-from .flow.base import check_flow_output
-from .io.atomic import AtomicFile, write_bytes_atomically
-from .io.ground_truth import DisparityFormat
-from .machine import describe_machine
-from .metrics import edge_band
-from .network import BiDAStereoNet
-from .precision import PRECISIONS, autocast
+from ..flow import FlowBackend, create_flow_backend
+from ..flow.base import check_flow_output
+from ..io.atomic import AtomicFile, write_bytes_atomically
+from ..io.ground_truth import DisparityFormat
+from ..machine import describe_machine
+from ..metrics import edge_band
+from ..network import BiDAStereoNet
+from ..precision import PRECISIONS, autocast
 from .synthetic import SceneOptions, generate_clip
 
 logger = logging.getLogger(__name__)
@@ -365,7 +365,7 @@ class FolderClips:
     """
 
     def __init__(self, recipe: Recipe, root: str | os.PathLike[str], disparity_format: str = "npy") -> None:
-        from .io import open_stereo, read_disparity
+        from ..io import open_stereo, read_disparity
 
         self.recipe = recipe
         self.augment = recipe.augment_options()
@@ -623,8 +623,8 @@ class Trainer:
 
     def _frozen_raft(self):
         """RAFT with the ``init`` checkpoint's weights (``raft.model.*``), frozen, for ``flow="raft"``."""
-        from .network import RAFT
-        from .weights import RAFT_PREFIX, load_into, read_checkpoint
+        from ..network import RAFT
+        from ..weights import RAFT_PREFIX, load_into, read_checkpoint
 
         if not self.recipe.init or Path(self.recipe.init).is_dir():
             raise InputError("flow 'raft' needs init: a checkpoint file with RAFT weights (raft.model.*), e.g. the authors'")
@@ -849,7 +849,7 @@ def _earlier_stages(recipe: Recipe) -> dict:
     if not recipe.init:
         return {}
     if Path(recipe.init).is_file():
-        from .weights import read_trained_metadata
+        from ..weights import read_trained_metadata
 
         digest = hashlib.sha256(Path(recipe.init).read_bytes()).hexdigest()
         trained = read_trained_metadata(recipe.init)  # None for weights not trained here: the hash says which
@@ -889,7 +889,7 @@ def _load_initial_weights(network: BiDAStereoNet, init: str) -> None:
     float32 weights of a finished run's folder (its ``checkpoint.pt``). A network with an edge
     refinement may start from one without: the stage keeps its fresh weights, which start as the
     identity (its last layer is zero)."""
-    from .weights import RAFT_PREFIX, load_into, read_checkpoint
+    from ..weights import RAFT_PREFIX, load_into, read_checkpoint
 
     state = _finished_run(init)["network"] if Path(init).is_dir() else read_checkpoint(init)
     stereo = {k: v for k, v in state.items() if not k.startswith(RAFT_PREFIX)}
@@ -913,7 +913,7 @@ def export_weights(
     schedule and independent windows (window 10, overlap 2); ``metadata`` is merged into the
     recipe, steps, training time and device recorded here.
     """
-    from .weights import save_trained_weights
+    from ..weights import save_trained_weights
 
     recipe, state = trainer.recipe, trainer.state
     settings = {"iters": recipe.iters, "window": 10, "overlap": 2, "carry_state": False, "schedule": "stream"}

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 from .photos import PHOTO_SETS, load_photos
 from .synthetic import SyntheticClip
 

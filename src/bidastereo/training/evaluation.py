@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, ReadError, ShapeError
-from .io import StereoFrameFolders, StereoReader, natural_sort_key, open_stereo, read_disparity, read_sintel_occlusion
-from .io.frames import IMAGE_EXTENSIONS
-from .metrics import METRIC_NAMES, PixelScore, flow_consistency_from_frames, photometric_error, sequence_metrics
+from ..errors import InputError, ReadError, ShapeError
+from ..io import StereoFrameFolders, StereoReader, natural_sort_key, open_stereo, read_disparity, read_sintel_occlusion
+from ..io.frames import IMAGE_EXTENSIONS
+from ..metrics import METRIC_NAMES, PixelScore, flow_consistency_from_frames, photometric_error, sequence_metrics
 
 #: Formats of disparity files and the suffix of each.
 FORMAT_SUFFIXES: dict[str, str] = {"npy": ".npy", "pfm": ".pfm", "png16": ".png", "sintel": ".png"}

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import torch
 
-from ._version import __version__
-from .errors import InputError
-from .network import BiDAStereoNet
+from .._version import __version__
+from ..errors import InputError
+from ..network import BiDAStereoNet
 
 __all__ = ["ENGINES", "OnnxRuntimeEngine", "make_engine"]
 
@@ -46,10 +46,10 @@ class OnnxRuntimeEngine:
     name = "onnxruntime"
 
     def __init__(self, network: BiDAStereoNet, *, cache: str | Path | None = None, threads: int | None = None) -> None:
-        from .export import require_onnx
+        from ..export import require_onnx
 
         require_onnx(exporting=True)  # it exports on first use
-        from .hub import cache_dir
+        from ..hub import cache_dir
 
         self.network = network
         self.cache = Path(cache) if cache is not None else cache_dir() / "onnx"
@@ -75,7 +75,7 @@ class OnnxRuntimeEngine:
 
     def window(self, iters: int):
         """The :class:`~bidastereo.export.OnnxWindow` for ``iters``: loaded, exported first if not cached."""
-        from .export import OnnxWindow, export_network
+        from ..export import OnnxWindow, export_network
 
         with self._lock:
             if iters not in self._windows:

@@ -32,8 +32,8 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import InputError, OutputExistsError
-from .io import (
+from ..errors import InputError, OutputExistsError
+from ..io import (
     PNG16_MAX_DISPARITY,
     AtomicFile,
     DisparityColorizer,
@@ -45,9 +45,9 @@ from .io import (
     write_png16_disparity,
     write_rgb_png,
 )
-from .io.atomic import remove_stale_temporaries
-from .io.pointcloud import write_point_cloud
-from .rectification import Rectification
+from ..io.atomic import remove_stale_temporaries
+from ..io.pointcloud import write_point_cloud
+from ..geometry.rectification import Rectification
 
 logger = logging.getLogger(__name__)
 

@@ -16,10 +16,10 @@ import torch
 from torch import Tensor
 
 from .engines import OnnxRuntimeEngine
-from .flow.base import FlowBackend, check_flow_output
-from .network import BiDAStereoNet
-from .ops import Padding, owned
-from .precision import arithmetic
+from ..flow.base import FlowBackend, check_flow_output
+from ..network import BiDAStereoNet
+from ..ops import Padding, owned
+from ..precision import arithmetic
 from .schedule import Schedule, Window
 
 

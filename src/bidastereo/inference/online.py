@@ -16,14 +16,14 @@ from collections.abc import Iterable, Iterator
 import torch
 from torch import Tensor
 
-from .errors import InputError, ShapeError
-from .flow.base import FlowBackend
+from ..errors import InputError, ShapeError
+from ..flow.base import FlowBackend
 from .inputs import checked_frame
-from .network import BiDAStereoNet
-from .ops import Padding, owned
+from ..network import BiDAStereoNet
+from ..ops import Padding, owned
 from .schedule import OnlineSchedule, Window
 from .streaming import WindowOptions, _WindowRunner
-from .typing import Disparity, Frame
+from ..typing import Disparity, Frame
 
 __all__ = ["OnlineStream", "run_online"]
 

@@ -30,9 +30,9 @@ import cv2
 import numpy as np
 
 from .calibration import StereoCalibration
-from .errors import InputError, ShapeError
-from .io.arrays import ArrayLike, as_disparity_map, as_rgb_image
-from .io.pointcloud import PointCloud
+from ..errors import InputError, ShapeError
+from ..io.arrays import ArrayLike, as_disparity_map, as_rgb_image
+from ..io.pointcloud import PointCloud
 from .rectification_check import gather_matches
 
 __all__ = [

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .errors import InputError, ShapeError
-from .typing import Frame, FramePairs, Image, Video
+from ..errors import InputError, ShapeError
+from ..typing import Frame, FramePairs, Image, Video
 
 
 _FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)

@@ -26,9 +26,9 @@ import cv2
 import numpy as np
 import torch
 
-from ._version import __version__
-from .errors import InputError, ReadError, ShapeError
-from .io.images import FrameSize, bgr_to_rgb, check_frame_size, resize_frame
+from .._version import __version__
+from ..errors import InputError, ReadError, ShapeError
+from ..io.images import FrameSize, bgr_to_rgb, check_frame_size, resize_frame
 from .jobs import (
     NetworkSettings,
     _to_input_size,
@@ -37,10 +37,10 @@ from .jobs import (
     checkpoint_metadata,
     network_settings,
 )
-from .model import StereoVideoModel, resolve_device
-from .online import OnlineStream
+from ..model import StereoVideoModel, resolve_device
+from ..inference.online import OnlineStream
 from .outputs import OutputOptions, PredictionWriter
-from .precision import check_precision, resolve_precision
+from ..precision import check_precision, resolve_precision
 
 __all__ = ["CapturedPair", "LiveJob", "LiveReport", "LiveStereo", "camera_source", "run_live"]
 
