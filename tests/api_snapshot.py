@@ -52,10 +52,11 @@ INTERNAL_MODULES = {
 
 #: Folders of the package's layers (docs/README.md, "Layout") that hold modules and export nothing
 #: themselves. Until 0.4 their modules are public under their old paths, one level down
-#: (``bidastereo._MOVED_MODULES``); ``training`` is a layer and a public module (its loop's names).
+#: (``bidastereo._MOVED_MODULES``). ``export`` and ``training`` are layers and public modules: they
+#: export the names of their graph and their loop.
 LAYER_FOLDERS = ("apps", "geometry", "inference")
 #: Where the names of a module that is not one level down are documented, besides the moved ones.
-REEXPORTED_MODULES = {"bidastereo.training.loop": "bidastereo.training"}
+REEXPORTED_MODULES = {"bidastereo.export.graph": "bidastereo.export", "bidastereo.training.loop": "bidastereo.training"}
 
 #: Dunder methods that are part of a class's interface.
 PUBLIC_DUNDERS = frozenset({"__call__", "__iter__", "__len__", "__getitem__", "__contains__", "__enter__", "__exit__"})

@@ -1,4 +1,4 @@
-"""ONNX export of one window, and the onnxruntime engine (bidastereo.export, bidastereo.inference.engines).
+"""ONNX export of one window, and the onnxruntime engine (bidastereo.export, bidastereo.export.engine).
 
 Each export takes minutes (the iterations are unrolled), so the graphs are exported once per
 session: the tiny network's through :func:`export_onnx` (dynamic and static), the tiny and the
@@ -52,7 +52,7 @@ def tiny_export(tmp_path_factory: pytest.TempPathFactory):
 def onnx_cache(tmp_path_factory: pytest.TempPathFactory, tiny_export) -> Iterator[Path]:
     """The module's cache folder (``$BIDASTEREO_CACHE``), holding the tiny graph under the engine's key
     for it (one export less); ``bidastereo-compact``'s is exported by the engine on first use."""
-    from bidastereo.inference.engines import OnnxRuntimeEngine
+    from bidastereo.export.engine import OnnxRuntimeEngine
 
     folder = tmp_path_factory.mktemp("cache")
     key = OnnxRuntimeEngine(tiny_model().network, cache=folder).key(2)

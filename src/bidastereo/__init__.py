@@ -49,7 +49,7 @@ _MOVED_MODULES = {
     "bidastereo.calibration": "bidastereo.geometry.calibration",
     "bidastereo.cli": "bidastereo.apps.cli",
     "bidastereo.distributed": "bidastereo.apps.distributed",
-    "bidastereo.engines": "bidastereo.inference.engines",
+    "bidastereo.engines": "bidastereo.export.engine",
     "bidastereo.evaluation": "bidastereo.training.evaluation",
     "bidastereo.inputs": "bidastereo.inference.inputs",
     "bidastereo.jobs": "bidastereo.apps.jobs",

@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from .config import BiDAStereoConfig
-from .inference.engines import OnnxRuntimeEngine, make_engine
+from .export.engine import OnnxRuntimeEngine, make_engine
 from .errors import CheckpointError, InputError
 from .flow import FlowBackend, create_flow_backend
 from .hub import resolve_checkpoint

@@ -34,7 +34,7 @@ from typing import get_args
 import torch
 
 from .. import __version__
-from ..inference.engines import ENGINES
+from ..export.engine import ENGINES
 from ..errors import BiDAStereoError, InputError, OutputExistsError
 from ..training.evaluation import (
     FORMAT_SUFFIXES,

@@ -15,12 +15,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .engines import OnnxRuntimeEngine
 from ..flow.base import FlowBackend, check_flow_output
 from ..network import BiDAStereoNet
 from ..ops import Padding, owned
 from ..precision import arithmetic
 from .schedule import Schedule, Window
+from .window_engine import WindowEngine
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,7 @@ class WindowOptions:
     precision: str = "fp32"  # arithmetic of the networks (bidastereo.precision); outputs are float32
     allow_tf32: bool = False  # fp32 on CUDA: let cuDNN and cuBLAS use TF32 (not the exact function)
     frames_per_batch: int = 8  # frames encoded together by the feature network
-    engine: OnnxRuntimeEngine | None = None  # runs each window's network instead of PyTorch (bidastereo.engines)
+    engine: WindowEngine | None = None  # runs each window's network instead of PyTorch (bidastereo.export.engine)
 
 
 #: ``(first frame of a window, {frame: motion state [1, state, h16, w16]})``: the states a window starts from.

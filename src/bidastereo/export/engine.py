@@ -1,5 +1,8 @@
 """What runs a window's stereo network: PyTorch (the default), or onnxruntime on an exported graph.
 
+:class:`OnnxRuntimeEngine` is a :class:`~bidastereo.inference.window_engine.WindowEngine`, the
+protocol the streaming loop calls, so the inference layer never imports this one.
+
 ``StereoVideoModel(..., engine="onnxruntime")`` (or ``from_pretrained(..., engine=...)``) gives
 the model an :class:`OnnxRuntimeEngine`: the schedules, the caches of features and flows, and
 the flow backend stay as they are, and each window's network runs as the ONNX graph of
@@ -22,7 +25,9 @@ import torch
 
 from .._version import __version__
 from ..errors import InputError
+from ..hub import cache_dir
 from ..network import BiDAStereoNet
+from .graph import OnnxWindow, export_network, require_onnx
 
 __all__ = ["ENGINES", "OnnxRuntimeEngine", "make_engine"]
 
@@ -46,11 +51,7 @@ class OnnxRuntimeEngine:
     name = "onnxruntime"
 
     def __init__(self, network: BiDAStereoNet, *, cache: str | Path | None = None, threads: int | None = None) -> None:
-        from ..export import require_onnx
-
         require_onnx(exporting=True)  # it exports on first use
-        from ..hub import cache_dir
-
         self.network = network
         self.cache = Path(cache) if cache is not None else cache_dir() / "onnx"
         self.threads = threads
@@ -75,8 +76,6 @@ class OnnxRuntimeEngine:
 
     def window(self, iters: int):
         """The :class:`~bidastereo.export.OnnxWindow` for ``iters``: loaded, exported first if not cached."""
-        from ..export import OnnxWindow, export_network
-
         with self._lock:
             if iters not in self._windows:
                 path = self.path(iters)

@@ -1,23 +1,5 @@
-"""One window of a BiDAStereo network as an ONNX graph, and that graph run by onnxruntime (docs/export.md).
-
-The graph is the stereo network over one window, at a fixed number of refinement iterations:
-
-* inputs ``left``, ``right`` ``[T, 3, H, W]`` float32 RGB in [0, 255], padded as ``predict`` pads
-  them (:meth:`bidastereo.ops.Padding.for_size`: replicated borders up to multiples of 32, at
-  least the config's ``min_padded_size``); ``flow_forward``, ``flow_backward`` ``[T - 1, 2, H/4,
-  W/4]``, the right view's optical flow between consecutive frames in quarter-resolution pixels
-  (the flow-backend contract, :mod:`bidastereo.flow.base`); ``motion_state`` ``[T, S, H/c, W/c]``
-  and ``carried`` ``[T]``: frame ``t`` starts from ``motion_state[t]`` where ``carried[t]`` is 1,
-  from the network's learned initial state where it is 0 (all zeros: no carried state);
-* outputs ``disparity`` ``[T, H, W]`` (positive pixels, padded: crop it as the input was padded)
-  and ``motion_state_out`` ``[T, S, H/c, W/c]``, the state a next window may start from.
-
-``c`` is the coarsest scale of the cascade (``config.stereo.scales[0]``: 16). The flow backend
-stays outside the graph, so RAFT, DIS or a caller's own flow feeds it. The graph uses standard
-ONNX operators only (``GridSample`` for warping and sampling, opset 16 or later). The file carries
-its config, settings and the package version as metadata (:func:`read_onnx_metadata`).
-Exporting needs the ``[onnx]`` extra: onnx, onnxruntime and onnxscript (PyTorch's exporter).
-"""
+"""One window of a BiDAStereo network as an ONNX graph: its export, its metadata, and the graph run
+by onnxruntime (:mod:`bidastereo.export` describes the graph's inputs and outputs)."""
 
 from __future__ import annotations
 
@@ -30,21 +12,18 @@ from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol, runtime_checkable
 
 import torch
 from torch import Tensor, nn
 
-from ._version import __version__
-from .config import BiDAStereoConfig
-from .errors import CheckpointError, InputError, ReadError, ShapeError
-from .io.atomic import check_output_path, write_bytes_atomically
-from .network import BiDAStereoNet
-from .ops import Padding
-from .inference.settings import check_settings, resolve_settings
-
-if TYPE_CHECKING:  # the model module imports this package's engines, which import this module lazily
-    from .model import StereoVideoModel
+from .._version import __version__
+from ..config import BiDAStereoConfig
+from ..errors import CheckpointError, InputError, ReadError, ShapeError
+from ..inference.settings import check_settings, resolve_settings
+from ..io.atomic import check_output_path, write_bytes_atomically
+from ..network import BiDAStereoNet
+from ..ops import Padding
 
 __all__ = ["METADATA_KEY", "ExportedWindow", "OnnxWindow", "WindowGraph", "export_network", "export_onnx", "read_onnx_metadata"]
 
@@ -101,6 +80,16 @@ def example_inputs(config: BiDAStereoConfig, frames: int, height: int, width: in
     return (*images, *flows, motion, torch.zeros(frames))
 
 
+@runtime_checkable
+class ExportableModel(Protocol):
+    """What :func:`export_onnx` reads of a :class:`~bidastereo.StereoVideoModel`: its network, its
+    checkpoint's recommended settings and its flow backend (named in the graph's metadata)."""
+
+    network: BiDAStereoNet
+    recommended: Mapping[str, object]
+    flow: object
+
+
 @dataclass(frozen=True)
 class ExportedWindow:
     """What :func:`export_onnx` wrote."""
@@ -112,7 +101,7 @@ class ExportedWindow:
 
 
 def export_onnx(
-    model: StereoVideoModel,
+    model: ExportableModel,
     path: str | os.PathLike[str],
     *,
     frames: int = 10,
