@@ -170,6 +170,7 @@ def state_of(model: StereoVideoModel) -> dict[str, torch.Tensor]:
 TINY = {"crop": (64, 96), "options": AdaptOptions(frames=3)}
 
 
+@pytest.mark.slow
 def test_adapt_returns_a_new_model_and_leaves_the_original_as_it_was(clip, fast_model):
     before = state_of(fast_model)
     progress = []
@@ -185,6 +186,7 @@ def test_adapt_returns_a_new_model_and_leaves_the_original_as_it_was(clip, fast_
     assert adapted.predict(clip.left, clip.right).disparity.shape == (6, 64, 128)
 
 
+@pytest.mark.slow
 def test_the_same_seed_gives_the_same_weights_and_a_resumed_run_the_same_as_one_that_never_stopped(clip, fast_model, tmp_path):
     straight = fast_model.adapt(clip.left, clip.right, steps=3, **TINY)
     again = fast_model.adapt(clip.left, clip.right, steps=3, **TINY)
@@ -197,6 +199,7 @@ def test_the_same_seed_gives_the_same_weights_and_a_resumed_run_the_same_as_one_
     assert resumed.metadata["adaptation"]["losses"] == straight.metadata["adaptation"]["losses"]
 
 
+@pytest.mark.slow
 def test_a_run_folder_of_other_footage_is_refused(clip, fast_model, tmp_path):
     fast_model.adapt(clip.left, clip.right, steps=1, folder=tmp_path / "run", **TINY)
     with pytest.raises(CheckpointError, match="another recipe"):

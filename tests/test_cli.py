@@ -24,7 +24,6 @@ import pytest
 import torch
 
 from bidastereo import StereoVideoModel
-
 from bidastereo.apps import cli
 from bidastereo.io import (
     VideoWriter,
@@ -176,6 +175,7 @@ def full_run(clip: tuple[Path, Path], reference_weights: Path, tmp_path_factory:
 
 
 # --------------------------------------------------------------------------------- outputs
+@pytest.mark.slow
 def test_folder_outputs_equal_model_predict(
     full_run: Path, clip: tuple[Path, Path], reference_model: StereoVideoModel
 ):
@@ -205,6 +205,7 @@ def test_folder_outputs_equal_model_predict(
     assert json.loads((full_run / "predict.json").read_text())["iters"] == 2
 
 
+@pytest.mark.slow
 def test_video_outputs_equal_model_predict_on_decoded_frames(
     reference_weights: Path, reference_model: StereoVideoModel, tmp_path: Path
 ):
@@ -369,6 +370,7 @@ def test_an_interrupted_overwrite_leaves_no_file_of_the_earlier_run(
         np.testing.assert_array_equal(np.load(path), 20.0)
 
 
+@pytest.mark.slow
 def test_resume_refuses_other_settings(
     full_run: Path, clip: tuple[Path, Path], unbuildable_model: None, capsys: pytest.CaptureFixture[str]
 ):
@@ -378,6 +380,7 @@ def test_resume_refuses_other_settings(
     assert "settings differ" in message and "iters: 2 then, 4 now" in message and "checkpoint:" in message
 
 
+@pytest.mark.slow
 def test_resume_of_a_finished_run_does_nothing(
     full_run: Path,
     clip: tuple[Path, Path],
@@ -429,6 +432,7 @@ def check_only_complete_files(out: Path) -> list[Path]:
     return files
 
 
+@pytest.mark.slow
 def test_killed_run_leaves_complete_files_and_resume_equals_uninterrupted_run(
     full_run: Path, clip: tuple[Path, Path], reference_weights: Path, tmp_path: Path
 ):
@@ -462,6 +466,7 @@ def test_killed_run_leaves_complete_files_and_resume_equals_uninterrupted_run(
             )
 
 
+@pytest.mark.slow
 def test_ctrl_c_exits_130_leaving_only_complete_files(
     clip: tuple[Path, Path], reference_weights: Path, tmp_path: Path
 ):
@@ -568,6 +573,7 @@ def test_evaluate_png16_zero_is_no_ground_truth_and_names_must_pair(
     assert "only in the first: ['007']; only in the second: ['001']" in message
 
 
+@pytest.mark.slow
 def test_evaluate_reads_a_predict_output_folder(full_run: Path, capsys: pytest.CaptureFixture[str]):
     arguments = [
         "evaluate",

@@ -13,7 +13,6 @@ import pytest
 import torch
 
 from bidastereo import StereoVideoModel
-
 from bidastereo.apps import cli
 from bidastereo.geometry.calibration import read_calibration, write_calibration
 from bidastereo.io import read_ply, read_rgb_image, write_rgb_png

@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 
 from bidastereo.apps import cli
-
 from bidastereo.training import synthetic
 from bidastereo.io import read_npy_disparity
 

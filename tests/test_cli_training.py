@@ -9,12 +9,13 @@ import pytest
 from model_helpers import tiny_config
 
 from bidastereo import StereoVideoModel
-
 from bidastereo.apps import cli
 from bidastereo.io import open_stereo, read_npy_disparity
 from bidastereo.training.synthetic import SceneOptions, generate_clip
 from bidastereo.training import COMPACT_RECIPE, Recipe
 from bidastereo.weights import read_trained_metadata
+
+pytestmark = pytest.mark.slow  # trains through the command line
 
 
 def test_synth_writes_the_clip_of_its_seed(tmp_path, capsys):

@@ -30,6 +30,8 @@ from bidastereo.errors import InputError
 from bidastereo.io import VideoWriter, read_pfm, write_rgb_png
 from bidastereo.weights import save_trained_weights
 
+pytestmark = pytest.mark.slow  # starts a local Ray instance
+
 HEIGHT, WIDTH = 40, 48
 SETTINGS = {"iters": 2, "window": 4, "overlap": 1}
 CLI_SETTINGS = ["--iters", "2", "--window", "4", "--overlap", "1"]

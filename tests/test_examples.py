@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # runs every example in its own interpreter
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 

@@ -28,6 +28,8 @@ from bidastereo import BiDAStereoConfig, CheckpointError, InputError, OutputExis
 from bidastereo.apps.cli import main
 from bidastereo.weights import save_trained_weights
 
+pytestmark = pytest.mark.slow  # each test exports an ONNX graph or runs one (the export takes tens of seconds)
+
 ONNX_MISSING = any(importlib.util.find_spec(name) is None for name in ("onnx", "onnxruntime", "onnxscript"))
 
 

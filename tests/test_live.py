@@ -12,7 +12,6 @@ import pytest
 from model_helpers import tiny_model
 
 from bidastereo import StereoVideoModel
-
 from bidastereo.apps import cli
 from bidastereo.errors import ReadError
 from bidastereo.io import VideoWriter

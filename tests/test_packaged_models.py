@@ -20,6 +20,8 @@ from bidastereo.metrics import sequence_metrics
 from bidastereo.training.synthetic import SceneOptions, generate_clip
 from bidastereo.training import TEST_SEED
 
+pytestmark = pytest.mark.slow  # predicts clips with the packaged models
+
 
 @dataclass(frozen=True)
 class Packaged:

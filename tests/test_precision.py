@@ -17,7 +17,6 @@ import torch
 from hypothesis import given, settings
 
 from bidastereo import InputError, RAFTFlow
-
 from bidastereo.apps import cli
 from bidastereo.network import RAFT
 from bidastereo.network.raft import CorrelationPyramid

@@ -22,7 +22,6 @@ from safetensors.torch import load_file, save_file
 from model_helpers import random_clip, tiny_config
 
 from bidastereo import BiDAStereoConfig, StereoVideoModel, hub
-
 from bidastereo.apps import cli
 from bidastereo import model as model_module
 from bidastereo.errors import CheckpointError, InputError, OutputExistsError

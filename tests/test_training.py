@@ -93,6 +93,7 @@ class _FixedData:
         return self.fixed
 
 
+@pytest.mark.slow
 def test_a_few_dozen_steps_lower_the_loss_and_beat_a_constant_disparity(tiny_recipe, tmp_path):
     """Learning per-pixel disparity, not an offset: a network that can only learn a constant
     (the best one for an L1 error is the median) does not pass. Measured: EPE 7.7 px at the first
@@ -109,6 +110,7 @@ def test_a_few_dozen_steps_lower_the_loss_and_beat_a_constant_disparity(tiny_rec
     assert np.mean(errors[-5:]) < 0.75 * constant_epe, (np.mean(errors[-5:]), constant_epe)
 
 
+@pytest.mark.slow
 def test_resumed_run_equals_uninterrupted_run(tiny_recipe, tmp_path):
     whole = Trainer(tiny_recipe, tmp_path / "whole")
     whole.run(progress=False)
@@ -133,6 +135,7 @@ def test_resume_with_another_recipe_is_refused(tiny_recipe, tmp_path):
         Trainer(changed, tmp_path)
 
 
+@pytest.mark.slow
 def test_stream_training_carries_the_first_windows_state(tiny_recipe, tmp_path, monkeypatch):
     recipe = Recipe(**{**tiny_recipe.__dict__, "stream_training": True, "overlap": 1})
     assert recipe.clip_frames == 5
@@ -157,6 +160,7 @@ def test_stream_training_carries_the_first_windows_state(tiny_recipe, tmp_path, 
     assert torch.equal(second_initial[1], fresh[:, None, None].expand_as(second_initial[1]))
 
 
+@pytest.mark.slow
 def test_bf16_autocast_trains_on_cpu(tiny_recipe, tmp_path):
     # Windows of 5 frames: oneDNN's bf16 backward of the temporal 5-tap convolutions gives NaN
     # weight gradients on shorter windows (the step is then skipped, see the next test).
@@ -204,6 +208,7 @@ def test_fine_tuning_from_a_checkpoint_of_another_config_is_refused(tiny_recipe,
         Trainer(recipe, tmp_path / "run")
 
 
+@pytest.mark.slow
 def test_fine_tuning_starts_from_the_given_weights(tiny_recipe, tmp_path):
     from bidastereo.weights import save_checkpoint
 
@@ -230,6 +235,7 @@ def _write_sequence(folder, frames=4, height=64, width=64, disparity_size=None, 
     return clip
 
 
+@pytest.mark.slow
 def test_folder_data_trains_on_the_users_sequences(tiny_recipe, tmp_path):
     clip = _write_sequence(tmp_path / "data" / "seq0")
     recipe = Recipe(**{**tiny_recipe.__dict__, "data": str(tmp_path / "data")})
@@ -279,6 +285,7 @@ def test_a_non_finite_gradient_skips_the_update(tiny_recipe, tmp_path, monkeypat
     assert all(torch.equal(before[k], v) for k, v in trainer.state.network.state_dict().items())
 
 
+@pytest.mark.slow
 def test_a_second_stage_starts_from_a_finished_runs_folder(tiny_recipe, tmp_path):
     first = Trainer(tiny_recipe, tmp_path / "stage1")
     first.run(progress=False)
@@ -295,6 +302,7 @@ def test_an_unfinished_run_cannot_start_a_second_stage(tiny_recipe, tmp_path):
         Trainer(second, tmp_path / "stage2")
 
 
+@pytest.mark.slow
 def test_raft_flow_is_frozen_and_loaded_from_the_initial_checkpoint(tmp_path):
     from bidastereo.network import RAFT
     from bidastereo.weights import join_checkpoint, save_checkpoint
