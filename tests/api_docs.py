@@ -264,6 +264,16 @@ def _text(doc: str) -> list[str]:
     return [doc, ""] if doc else []
 
 
+def _moved(module_name: str) -> list[str]:
+    """The note on a module documented under the path it had before it moved into a layer folder."""
+    import bidastereo
+
+    new = bidastereo._MOVED_MODULES.get(module_name)
+    if new is None:
+        return []
+    return [f"Now `{new}`: this path works until 0.4, with a `DeprecationWarning` (api-policy.md, \"Deprecations\").", ""]
+
+
 def render() -> str:
     modules = import_public_modules()
     canonical = canonical_keys(modules)
@@ -271,7 +281,7 @@ def render() -> str:
     lines += ["Not public: names with a leading underscore, and these modules:", ""]
     lines += [f"* `bidastereo.{name}`: {why}" for name, why in INTERNAL_MODULES.items() if not name.startswith("_")] + [""]
     for module_name, module in modules.items():
-        lines += [f"## {anchor(module_name)}`{module_name}`", ""] + _doc(module)
+        lines += [f"## {anchor(module_name)}`{module_name}`", ""] + _moved(module_name) + _doc(module)
         aliases = []
         for name in public_names(module):
             key, value = f"{module_name}.{name}", getattr(module, name)

@@ -137,11 +137,11 @@ def test_the_streaming_caches_hold_only_the_frames_they_keep():
     they were computed in, which would otherwise stay alive with them."""
     from bidastereo.ops import Padding
     from bidastereo.inference.schedule import make_schedule
-    from bidastereo.inference.streaming import WindowOptions, _WindowRunner
+    from bidastereo.inference.streaming import WindowOptions, WindowRunner
 
     model = tiny_model()
     left, right = random_clip(frames=6, height=64, width=64)
-    runner = _WindowRunner(
+    runner = WindowRunner(
         model.network, model.flow, torch.device("cpu"), Padding.for_size(64, 64),
         WindowOptions(2, share_between_windows=True, carry_state=True),
     )  # fmt: skip

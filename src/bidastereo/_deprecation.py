@@ -64,38 +64,32 @@ def renamed_argument(old: str, new: str, *, since: str, removed_in: str) -> Call
     return decorate
 
 
-@typing.no_type_check  # no runtime checker's frame between the import statement and the warning
-class _MovedModuleFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """Finds a moved module under its old name: the module at its new path, imported with a warning."""
-
-    def __init__(self, moves: Mapping[str, str], since: str, removed_in: str) -> None:
-        self.moves = dict(moves)
-        self.since = since
-        self.removed_in = removed_in
-
-    def find_spec(self, fullname, path, target=None):
-        if fullname not in self.moves:
-            return None
-        return importlib.machinery.ModuleSpec(fullname, self)
-
-    def create_module(self, spec):
-        new = self.moves[spec.name]
-        warnings.warn(
-            f"the module {spec.name} is now {new} (since bidastereo {self.since}); "
-            f"{spec.name} will stop working in {self.removed_in}",
-            DeprecationWarning,
-            stacklevel=2,  # the warnings module skips the import system's frames: the import statement
-        )
-        module = importlib.import_module(new)
-        spec.loader_state = module.__spec__  # the import system gives the module the old name's spec next
-        return module
-
-    def exec_module(self, module) -> None:
-        module.__spec__ = module.__spec__.loader_state  # the module's own spec back: nothing runs again
-
-
 def moved_modules(moves: Mapping[str, str], *, since: str, removed_in: str) -> None:
     """Keep each old module path of ``moves`` (``{"bidastereo.schedule": "bidastereo.inference.schedule"}``)
     importable for one minor version: ``import old`` gives the module at its new path, the same object,
     and warns with a :class:`DeprecationWarning` naming both paths and the version that removes the old one."""
-    sys.meta_path.append(_MovedModuleFinder(moves, since, removed_in))
+    moves = dict(moves)
+
+    @typing.no_type_check  # no runtime checker's frame between the import statement and the warning
+    class MovedModuleFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+        """Finds a moved module under its old name: the module at its new path, imported with a warning."""
+
+        def find_spec(self, fullname, path, target=None):
+            return importlib.machinery.ModuleSpec(fullname, self) if fullname in moves else None
+
+        def create_module(self, spec):
+            new = moves[spec.name]
+            warnings.warn(
+                f"the module {spec.name} is now {new} (since bidastereo {since}); "
+                f"{spec.name} will stop working in {removed_in}",
+                DeprecationWarning,
+                stacklevel=2,  # the warnings module skips the import system's frames: the import statement
+            )
+            module = importlib.import_module(new)
+            spec.loader_state = module.__spec__  # the import system gives the module the old name's spec next
+            return module
+
+        def exec_module(self, module) -> None:
+            module.__spec__ = module.__spec__.loader_state  # the module's own spec back: nothing runs again
+
+    sys.meta_path.append(MovedModuleFinder())

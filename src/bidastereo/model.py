@@ -351,7 +351,7 @@ class StereoVideoModel:
     ) -> Iterator[tuple[int, Disparity]]:
         pairs = stereo_pairs(left, right)
         total = known_length(left)
-        report = _progress_reporter(progress, total)
+        report = progress_reporter(progress, total)
         minimum = self.config.min_padded_size
         multiple = self.config.pad_multiple
 
@@ -512,7 +512,7 @@ class StereoVideoModel:
             return self.predict(left_views, right_views, iters=iters).disparity
 
         footage = prepare_footage(stereo_pairs(left, right), anchor, options, training_size=trained_size)
-        report = _progress_reporter(progress, steps, unit="step", description="adapting")
+        report = progress_reporter(progress, steps, unit="step", description="adapting")
         try:
             adapted = adapt_network(
                 self.network, self.flow, footage, options, iters=iters, steps=steps, minutes=minutes, folder=folder,
@@ -592,7 +592,7 @@ def _config_differences(found: BiDAStereoConfig, given: BiDAStereoConfig, limit:
     return shown + (f"; and {len(different) - limit} more" if len(different) > limit else "")
 
 
-def _progress_reporter(
+def progress_reporter(
     progress: bool | ProgressCallback | None, total: int | None, *, unit: str = "frame", description: str = "disparity"
 ) -> Callable[[int | None], None]:
     """A function called with the frames (or steps) done so far, and with None once at the end."""

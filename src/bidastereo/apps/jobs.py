@@ -61,7 +61,7 @@ from ..io import RectifiedStereo, StereoFrameFolders, StereoReader, open_stereo,
 from ..io.atomic import write_bytes_atomically
 from ..io.frames import StereoPair
 from ..io.images import FrameSize, resize_frame
-from ..model import StereoVideoModel, _progress_reporter, resolve_device, resolve_settings
+from ..model import StereoVideoModel, progress_reporter, resolve_device, resolve_settings
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, OutputOptions, PredictionWriter
 from ..precision import INFERENCE_PRECISIONS, check_precision, resolve_precision
 from ..geometry.rectification import estimate_rectification
@@ -125,7 +125,7 @@ class NetworkSettings:
     flow: str | None = None  # a registered backend name; None: the checkpoint's (raft for the authors')
     precision: str = "fp32"
     device: str | None = None  # None: CUDA, else MPS, else the CPU
-    lookahead: int | None = None  # the "online" schedule's only (None there: 0)
+    lookahead: int | None = None  # the "online" schedule's only (None there: settings.DEFAULT_LOOKAHEAD)
     engine: str = "pytorch"  # or "onnxruntime" (bidastereo.engines)
 
 
@@ -621,7 +621,7 @@ def run_prediction(
         # The warm-up windows before the first exact one only fill the caches (no refinement).
         refine_from = first_exact - run.start if inject_from else _first_written_window_start(prepared.schedule, run)
         written_total = len(run.written) if run.stop != _UNKNOWN_LENGTH else None
-        report = _progress_reporter(progress, written_total)
+        report = progress_reporter(progress, written_total)
         pairs = _pairs_of(prepared.reader, run, prepared.input_size)
         left_images: dict[int, np.ndarray] = {}
         frames = model.stream(  # every setting given, so the run uses exactly what predict.json records
@@ -648,7 +648,7 @@ def run_prediction(
                         if index >= run.written.stop:
                             break
                         continue
-                    disparity = _to_input_size(disparity, prepared.input_size).numpy()
+                    disparity = to_input_size(disparity, prepared.input_size).numpy()
                     writer.write(index, prepared.frame_name(index), disparity, left_image)
                     written += 1
                     report(written)
@@ -830,7 +830,7 @@ def _network_inputs(
         yield resize_frame(left, size), resize_frame(right, size)
 
 
-def _to_input_size(disparity: Tensor, size: FrameSize) -> Tensor:
+def to_input_size(disparity: Tensor, size: FrameSize) -> Tensor:
     """Disparity computed at another size, at ``size``: bilinear, values times the width ratio."""
     height, width = disparity.shape
     if (height, width) == tuple(size):

@@ -4,7 +4,7 @@
 ``"online"`` schedule (:class:`~bidastereo.schedule.OnlineSchedule`): every push encodes the new
 pair, computes the flow of one new frame pair, and refines the window that ends at the new frame,
 reusing the features, flows and (with ``carry_state``) motion states of the frames it shares with
-the previous window (:class:`bidastereo.streaming._WindowRunner` keeps them). Frame ``t``'s
+the previous window (:class:`bidastereo.inference.streaming.WindowRunner` keeps them). Frame ``t``'s
 disparity comes back from the push of frame ``t + lookahead`` at the latest (docs/streaming.md). It holds one
 window of frames and the last window's output, however many frames are pushed.
 """
@@ -22,7 +22,7 @@ from .inputs import checked_frame
 from ..network import BiDAStereoNet
 from ..ops import Padding, owned
 from .schedule import OnlineSchedule, Window
-from .streaming import WindowOptions, _WindowRunner
+from .streaming import WindowOptions, WindowRunner
 from ..typing import Disparity, Frame
 
 __all__ = ["OnlineStream", "run_online"]
@@ -48,7 +48,7 @@ class OnlineStream:
     ) -> None:
         self.schedule = schedule
         self._network, self._flow, self._device, self._options = network, flow, device, options
-        self._runner: _WindowRunner | None = None
+        self._runner: WindowRunner | None = None
         self._first: tuple[torch.Size, str] | None = None  # the first frame's (3, H, W) and dtype
         self._last: tuple[Window, Tensor] | None = None  # the newest window run and its output
         self.frames_pushed = 0
@@ -80,7 +80,7 @@ class OnlineStream:
         if self._runner is None:
             config = self._network.config
             padding = Padding.for_size(*left_frame.shape[-2:], config.pad_multiple, config.min_padded_size)
-            self._runner = _WindowRunner(self._network, self._flow, self._device, padding, self._options)
+            self._runner = WindowRunner(self._network, self._flow, self._device, padding, self._options)
         self._runner.add_frame(index, left_frame, right_frame)
         self.frames_pushed += 1
         schedule = self.schedule

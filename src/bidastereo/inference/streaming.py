@@ -40,7 +40,7 @@ class WindowOptions:
 MotionStateCallback = Callable[[int, Mapping[int, Tensor]], None]
 
 
-class _WindowRunner:
+class WindowRunner:
     """Runs one window at a time, keeping the caches that the next window can reuse."""
 
     def __init__(
@@ -210,7 +210,7 @@ def run_schedule(
     refinement.
     """
     flow.reset()  # nothing of an earlier (perhaps abandoned) stream carries over
-    runner: _WindowRunner | None = None
+    runner: WindowRunner | None = None
     read, total = 0, None
     index, previous, previous_output = 0, None, None
     after_warmup = False  # whether `previous` follows warm-up windows, which emitted nothing
@@ -221,7 +221,7 @@ def run_schedule(
                 total = read
                 break
             if runner is None:
-                runner = _WindowRunner(
+                runner = WindowRunner(
                     network, flow, device, padding_for(*pair[0].shape[-2:]), options, motion_states, on_motion_states
                 )
             runner.add_frame(read, *pair)
