@@ -19,9 +19,10 @@ its config, settings and the package version as metadata (:func:`read_onnx_metad
 Exporting needs the ``[onnx]`` extra: onnx, onnxruntime and onnxscript (PyTorch's exporter).
 
 The folder holds the export layer: the graph (:mod:`.graph`, whose names this package exports)
-and the engine that runs a model's windows on it (:mod:`.engine`). It may import the network,
-``io``, ``ops``, ``config`` and the inference layer's settings and window-engine protocol; the
-model imports it, never the reverse.
+and the engine that runs a model's windows on it (:mod:`.engine`, a window engine of
+:mod:`bidastereo.inference.window_engine` by its shape). It may import the network, ``io``,
+``ops``, ``config``, ``hub`` (the cache of exported graphs) and the inference layer's settings;
+the model imports it, never the reverse.
 """
 
 from .graph import (

@@ -2,8 +2,8 @@
 this package exports: see there), the two generators of clips with exact ground truth (:mod:`.synthetic`, :mod:`.raycast`),
 photograph textures (:mod:`.photos`), augmentation and evaluation.
 
-It may import the network, the flow backends, the inference engine, ``io`` and ``metrics``; never
-the applications.
+It may import the network, the flow backends, ``io``, ``metrics``, ``precision``, ``weights`` and
+``machine``; never the model or the applications (``adaptation`` and ``apps`` build on it).
 """
 
 from .loop import (
