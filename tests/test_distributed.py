@@ -168,6 +168,7 @@ def test_segments_write_every_frame_once_from_windows_of_the_sequential_run(
     ("name", "window", "overlap", "flow"),
     [("stream", 5, 1, "dis"), ("stream", 9, 3, "raft"), ("official", 4, None, "dis")],
 )
+@pytest.mark.slow
 def test_segments_equal_the_unsplit_carry_free_run_bit_for_bit(name: str, window: int, overlap: int | None, flow: str):
     model = tiny_model()
     left, right = random_clip(frames=30, height=40, width=48, seed=3)

@@ -153,6 +153,7 @@ def test_the_reader_stage(tmp_path: Path, rig: RenderedRig):
         open_stereo(tmp_path / "left", tmp_path / "right", calibration=small)
 
 
+@pytest.mark.slow
 def test_depth_needs_no_arguments_with_a_calibrated_input(tmp_path: Path, rig: RenderedRig):
     for side, image in (("left", rig.left.image), ("right", rig.right.image)):
         (tmp_path / side).mkdir()

@@ -91,6 +91,7 @@ def test_recipe_json_round_trip_keeps_the_augment_options(tmp_path):
     assert again.augment_options() == COMPACT_GENERAL_RECIPE.augment_options()
 
 
+@pytest.mark.slow
 def test_export_now_writes_the_weights_of_an_unfinished_run(tmp_path, capsys):
     config = tmp_path / "tiny.json"
     config.write_text(json.dumps(tiny_config().to_dict()))

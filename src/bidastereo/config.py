@@ -8,10 +8,12 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
 
+from .errors import InputError
+
 
 def _require(condition: bool, message: str) -> None:
     if not condition:
-        raise ValueError(f"invalid configuration: {message}")
+        raise InputError(f"invalid configuration: {message}")
 
 
 @dataclass(frozen=True)
@@ -193,7 +195,7 @@ class BiDAStereoConfig:
             rest = {k: v for k, v in data.items() if k not in ("raft", "stereo")}
             return cls(raft=RAFTConfig(**_tuples(raft)), stereo=StereoConfig(**_tuples(stereo)), **rest)
         except (KeyError, TypeError) as error:
-            raise ValueError(f"invalid configuration: cannot rebuild BiDAStereoConfig from {data!r} ({error})") from None
+            raise InputError(f"invalid configuration: cannot rebuild BiDAStereoConfig from {data!r} ({error})") from None
 
 
 def _tuples(fields: dict) -> dict:

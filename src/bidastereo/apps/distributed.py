@@ -242,7 +242,7 @@ def _import_ray() -> Any:
     try:
         import ray
     except ImportError:
-        raise RayNotInstalledError(f"bidastereo.distributed runs on Ray, which is not installed: {RAY_EXTRA}") from None
+        raise RayNotInstalledError(f"bidastereo.apps.distributed runs on Ray, which is not installed: {RAY_EXTRA}") from None
     return ray
 
 
@@ -753,7 +753,7 @@ def predict_many(
                 )  # fmt: skip
             )
         else:
-            raise InputError(f"jobs must be bidastereo.distributed.Job objects, got a {type(job).__name__}")
+            raise InputError(f"jobs must be bidastereo.apps.distributed.Job objects, got a {type(job).__name__}")
     cluster = ClusterOptions(
         address=address, num_cpus=num_cpus, cpus_per_task=cpus_per_task, gpus_per_task=gpus_per_task,
         workers=workers, segment_frames=segment_frames, max_retries=max_retries,

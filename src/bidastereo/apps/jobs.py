@@ -126,7 +126,7 @@ class NetworkSettings:
     precision: str = "fp32"
     device: str | None = None  # None: CUDA, else MPS, else the CPU
     lookahead: int | None = None  # the "online" schedule's only (None there: settings.DEFAULT_LOOKAHEAD)
-    engine: str = "pytorch"  # or "onnxruntime" (bidastereo.engines)
+    engine: str = "pytorch"  # or "onnxruntime" (bidastereo.export.engine)
 
 
 @dataclass(frozen=True)
@@ -279,7 +279,7 @@ def check_job(job: PredictionJob) -> None:
     checkpoint's recommendation (its header only is read; not the input): one
     :class:`InputError` (or :class:`~bidastereo.errors.CheckpointError`) for the first bad one."""
     if not isinstance(job, PredictionJob):
-        raise InputError(f"expected a bidastereo.jobs.PredictionJob, got a {type(job).__name__}")
+        raise InputError(f"expected a bidastereo.apps.jobs.PredictionJob, got a {type(job).__name__}")
     _check_rectification_options(job)
     check_outputs(job.outputs, calibrated=bool(job.calibration))
     if job.existing not in ("refuse", "overwrite", "resume"):
