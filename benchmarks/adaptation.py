@@ -4,17 +4,19 @@ For each clip with ground truth that the model never saw (ray-cast scenes with p
 :mod:`bidastereo.raycast`, and held-out clips of the training generator), the model is adapted
 on the clip's own frames, its ground truth never read, and scored against the unadapted model
 and OpenCV SGBM (dense, no value = 0): EPE, EPE near depth edges and TEPE, after each of
-``--steps`` (one run resumed to more steps, so the curve costs one run). ``--half`` also adapts
-on the first half of each clip's frames and scores the second half: how much of the gain is
+``--steps`` (one run resumed to more steps, so the curve costs one run). ``--half-clips N`` also
+adapts on the first half of the first N clips' frames and scores the second half: how much of the gain is
 fitting the frames and how much carries over to frames it did not see. ``--real`` adapts on
 real frames without ground truth and reports photometric error and flicker before and after,
 against SGBM's (benchmarks/quality.py's real set, whose pictures go to ``--out``).
 
-Costs: seconds per step (training time only), the process's peak memory (ru_maxrss), the CPU.
-Run by hand, e.g.::
+Costs: seconds per step (training time only), the process's peak memory (ru_maxrss), the CPU;
+``--cost-only`` measures only those, on the first clip. Run by hand, e.g.::
 
     python benchmarks/adaptation.py --checkpoint bidastereo-fast --unseen-clips 2 --held-out-clips 1 \\
-        --steps 50,100,200 --half --real ../shared/real-demo --threads 2 --json benchmarks/results/adaptation-fast.json
+        --steps 50,100,200 --half-clips 1 --real ../shared/real-demo --threads 2 --json benchmarks/results/adaptation-fast.json
+    python benchmarks/adaptation.py --checkpoint bidastereo-compact --unseen-clips 1 --held-out-clips 0 --cost-only \\
+        --steps 5 --crop 256x320 --threads 2 --json benchmarks/results/adaptation-compact-cost-256x320.json
 """
 
 from __future__ import annotations
@@ -88,7 +90,12 @@ def main() -> None:
     parser.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(256, 320), help="HxW")
     parser.add_argument("--steps", type=lambda s: [int(v) for v in s.split(",")], default=[50, 100, 200],
                         help="scores after each of these step counts (one run, resumed)")
-    parser.add_argument("--half", action="store_true", help="also adapt on each clip's first half and score the second")
+    parser.add_argument("--half-clips", type=int, default=0,
+                        help="for the first N clips, also adapt on the first half of the frames and score the second")
+    parser.add_argument("--crop", type=lambda s: tuple(int(v) for v in s.split("x")),
+                        help="training crop HxW (default: the checkpoint's training size, as adapt's)")
+    parser.add_argument("--cost-only", action="store_true",
+                        help="only time the last --steps on the first clip (seconds a step, peak memory): no scores")
     parser.add_argument("--real", type=Path, help="folder with left/ and right/ real frames (no ground truth)")
     parser.add_argument("--real-frames", type=int, help="only the first N real frames (default: all)")
     parser.add_argument("--real-disparities", type=int, default=64, help="SGBM's numDisparities on the real frames")
@@ -99,12 +106,20 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     model = StereoVideoModel.from_pretrained(args.checkpoint, device="cpu")
-    options = AdaptOptions()
+    options = AdaptOptions(crop=args.crop)
     report = {"checkpoint": args.checkpoint, "options": options.__dict__, "machine": describe_machine(),
               "date": time.strftime("%Y-%m-%d"), "command": "benchmarks/adaptation.py " + " ".join(sys.argv[1:]), "clips": []}
     scratch = Path(tempfile.mkdtemp(prefix="bidastereo-adapt-bench-"))
     everything, second_half = slice(None), slice(args.frames // 2, None)
-    for index, (name, clip) in enumerate(clip_sets(args)):
+    clips = clip_sets(args)
+    if args.cost_only:
+        name, clip = clips[0]
+        started = time.perf_counter()
+        model.adapt(clip.left, clip.right, steps=args.steps[-1], options=options, folder=scratch / "cost")
+        report["cost"] = {"clip": name, "steps": args.steps[-1], "training_seconds": _training_seconds(scratch / "cost"),
+                          "wall_seconds": round(time.perf_counter() - started, 1)}
+        clips = []
+    for index, (name, clip) in enumerate(clips):
         print(f"{name}: {args.frames} frames of {args.size[1]}x{args.size[0]}", flush=True)
         before = model.predict(clip.left, clip.right).disparity.numpy()
         entry = {"clip": name, "unadapted": scored(before, clip.disparity), "sgbm": sgbm_scores(clip, everything)}
@@ -113,7 +128,7 @@ def main() -> None:
             model, clip.left, clip.right, args.steps, options, scratch / f"all-{index}",
             lambda adapted: scored(adapted.predict(clip.left, clip.right).disparity.numpy(), clip.disparity),
         )  # fmt: skip
-        if args.half:
+        if index < args.half_clips:
             half = args.frames // 2
             entry["unadapted_second_half"] = scored(before[second_half], clip.disparity[second_half])
             entry["sgbm_second_half"] = sgbm_scores(clip, second_half)
@@ -137,6 +152,8 @@ def main() -> None:
         picture(maps, args.out / "real.png")
     report["peak_memory_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     seconds = [row["training_seconds"] / row["steps"] for entry in report["clips"] for row in entry["adapted"][-1:]]
+    if "cost" in report:
+        seconds = [report["cost"]["training_seconds"] / report["cost"]["steps"]]
     report["seconds_per_step"] = float(np.mean(seconds)) if seconds else None
     print(f"peak memory {report['peak_memory_mib']} MiB; {report['seconds_per_step'] or float('nan'):.2f} s a step "
           f"on {report['machine']['cpu']}, {torch.get_num_threads()} threads")
