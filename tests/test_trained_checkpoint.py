@@ -313,7 +313,7 @@ def test_bad_settings_of_a_trained_model_are_still_rejected(loaded):
     "name, config, phrase",
     [
         ("bidastereo-compact", BiDAStereoConfig.compact(), "compact model trained by this library"),
-        ("bidastereo-fast", BiDAStereoConfig.fast(), "fast model trained by this library"),
+        ("bidastereo-fast", BiDAStereoConfig.fast().with_refinement(), "fast model trained by this library"),
     ],
 )
 def test_the_registry_entries_of_the_packaged_models(name, config, phrase):

@@ -113,11 +113,12 @@ PRETRAINED: dict[str, PretrainedWeights] = {
         filename="bidastereo-fast.safetensors",
         packaged="bidastereo-fast.safetensors",
         description=(
-            "The fast model trained by this library on synthetic stereo video with DIS optical flow "
-            "(BiDAStereoConfig.fast(): about a tenth of bidastereo-compact's arithmetic, less accurate; "
+            "The fast model trained by this library on synthetic stereo video with DIS optical flow, "
+            "photographic textures included (BiDAStereoConfig.fast().with_refinement(): about a tenth of "
+            "bidastereo-compact's arithmetic, with the image-guided edge refinement, less accurate; "
             "no RAFT weights; runs with flow='dis'). Shipped in the package."
         ),
-        num_parameters=540_896,  # BiDAStereoNet(BiDAStereoConfig.fast()): its whole state dict
+        num_parameters=556_129,  # BiDAStereoNet(BiDAStereoConfig.fast().with_refinement()): its whole state dict
     ),
     "bidastereo-sf": PretrainedWeights(
         name="bidastereo-sf",
