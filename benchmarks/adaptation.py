@@ -1,7 +1,7 @@
 """What adapting a checkpoint to footage without ground truth is worth (docs/adaptation.md).
 
 For each clip with ground truth that the model never saw (ray-cast scenes with photo textures,
-:mod:`bidastereo.raycast`, and held-out clips of the training generator), the model is adapted
+:mod:`bidastereo.training.raycast`, and held-out clips of the training generator), the model is adapted
 on the clip's own frames, its ground truth never read, and scored against the unadapted model
 and OpenCV SGBM (dense, no value = 0): EPE, EPE near depth edges and TEPE, after each of
 ``--steps`` (one run resumed to more steps, so the curve costs one run). ``--half-clips N`` also
@@ -38,8 +38,8 @@ from quality import UNSEEN_PHOTO_TEXTURES, UNSEEN_SEED, picture, real_set, score
 from bidastereo import StereoVideoModel  # noqa: E402
 from bidastereo.adaptation import AdaptOptions  # noqa: E402
 from bidastereo.machine import describe_machine  # noqa: E402
-from bidastereo.raycast import RaycastOptions, generate_scene_clip  # noqa: E402
-from bidastereo.synthetic import SceneOptions, generate_clip  # noqa: E402
+from bidastereo.training.raycast import RaycastOptions, generate_scene_clip  # noqa: E402
+from bidastereo.training.synthetic import SceneOptions, generate_clip  # noqa: E402
 from bidastereo.training import TEST_SEED  # noqa: E402
 
 COLUMNS = ("epe", "edge_epe", "tepe")

@@ -76,7 +76,7 @@ def write_frames(args: argparse.Namespace, folder: Path) -> tuple[Path, Path]:
     """The quick-start clip's first ``--frames`` frames (resized if asked), as uint8 ``[T, H, W, 3]`` .npy."""
     import cv2
 
-    from bidastereo.synthetic import QUICK_START, generate_clip
+    from bidastereo.training.synthetic import QUICK_START, generate_clip
 
     clip = generate_clip(0, QUICK_START)
     if args.frames > len(clip.left):

@@ -24,7 +24,7 @@ import torch
 
 from bidastereo import StereoVideoModel
 from bidastereo.machine import describe_machine, format_machine
-from bidastereo.synthetic import QUICK_START, generate_clip
+from bidastereo.training.synthetic import QUICK_START, generate_clip
 
 LAYOUTS = {"contiguous": torch.contiguous_format, "channels_last": torch.channels_last}
 

@@ -87,7 +87,7 @@ def write_frames(height: int, width: int, frames: int, folder: Path) -> tuple[st
     """The quick-start scene at ``height x width`` (its first ``frames`` frames), as uint8 ``.npy``."""
     import numpy as np
 
-    from bidastereo.synthetic import QUICK_START, generate_clip
+    from bidastereo.training.synthetic import QUICK_START, generate_clip
 
     clip = generate_clip(0, replace(QUICK_START, height=height, width=width, frames=frames))
     paths = []

@@ -33,7 +33,7 @@ from quality import layered_clips, mean_scores, scores, table, temporal_split, u
 
 from bidastereo import StereoVideoModel
 from bidastereo.machine import describe_machine, format_machine
-from bidastereo.schedule import Schedule, make_schedule, plan
+from bidastereo.inference.schedule import Schedule, make_schedule, plan
 from bidastereo.training import TEST_SEED
 
 COLUMNS = ["epe", "tepe", "tepe_boundary", "tepe_stream_boundary", "latency_median_ms", "latency_p95_ms", "fps"]

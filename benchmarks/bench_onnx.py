@@ -32,12 +32,12 @@ from pathlib import Path
 import torch
 
 from bidastereo import BiDAStereoConfig, StereoVideoModel
-from bidastereo.engines import OnnxRuntimeEngine
+from bidastereo.export.engine import OnnxRuntimeEngine
 from bidastereo.export import WindowGraph, example_inputs
 from bidastereo.machine import describe_machine, format_machine
 from bidastereo.network import BiDAStereoNet
 from bidastereo.ops import Padding
-from bidastereo.synthetic import QUICK_START, generate_clip
+from bidastereo.training.synthetic import QUICK_START, generate_clip
 
 
 def networks(args: argparse.Namespace) -> list[tuple[str, StereoVideoModel, dict, bool]]:

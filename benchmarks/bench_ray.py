@@ -1,6 +1,6 @@
 """Frames per second of ``predict_many`` on a local Ray cluster against one sequential process.
 
-Four short synthetic stereo clips (``bidastereo.synthetic``, frame folders) are predicted with the
+Four short synthetic stereo clips (``bidastereo.training.synthetic``, frame folders) are predicted with the
 shipped ``bidastereo-compact`` model and its recommended settings, writing ``.npy`` disparity:
 
 * ``sequential``: one process, ``--workers`` torch threads, the model loaded once, the clips one
@@ -33,7 +33,7 @@ from pathlib import Path
 
 def clips(root: Path, args: argparse.Namespace) -> list[Path]:
     """Write (once) the clips as ``root/clip<i>/left`` and ``right``."""
-    from bidastereo.synthetic import SceneOptions, generate_clip, save_clip
+    from bidastereo.training.synthetic import SceneOptions, generate_clip, save_clip
 
     folders = [root / f"clip{index}" for index in range(args.videos)]
     for seed, folder in enumerate(folders):
@@ -45,7 +45,7 @@ def clips(root: Path, args: argparse.Namespace) -> list[Path]:
 def run_sequential(folders: list[Path], out: Path, threads: int) -> dict[str, float]:
     import torch
 
-    from bidastereo.jobs import PredictionJob, load_model, prepare_prediction, run_prediction
+    from bidastereo.apps.jobs import PredictionJob, load_model, prepare_prediction, run_prediction
 
     torch.set_num_threads(threads)
     start = time.perf_counter()
@@ -60,7 +60,7 @@ def run_sequential(folders: list[Path], out: Path, threads: int) -> dict[str, fl
 
 
 def run_ray(folders: list[Path], out: Path, workers: int) -> dict[str, float]:
-    from bidastereo.distributed import Job, local_cluster, predict_many
+    from bidastereo.apps.distributed import Job, local_cluster, predict_many
 
     started = time.perf_counter()
     with local_cluster(num_cpus=workers, object_store_memory=200 * 2**20):

@@ -162,7 +162,7 @@ def clip_frames(frames: int, height: int | None, width: int | None) -> tuple[np.
     """The quick-start clip's first ``frames`` frames, resized if asked."""
     import cv2
 
-    from bidastereo.synthetic import QUICK_START, generate_clip
+    from bidastereo.training.synthetic import QUICK_START, generate_clip
 
     clip = generate_clip(0, QUICK_START)
     left, right = clip.left[:frames], clip.right[:frames]

@@ -104,7 +104,7 @@ def runs(precision: str, device: torch.device) -> str:
 
 def quick_start_clip(sizes: Sizes) -> tuple[torch.Tensor, torch.Tensor]:
     """The first frames of the README's quick-start clip, ``[T, 3, H, W]`` uint8 (resized for ``--tiny``)."""
-    from bidastereo.synthetic import QUICK_START, generate_clip
+    from bidastereo.training.synthetic import QUICK_START, generate_clip
 
     options = replace(QUICK_START, frames=sizes.clip_frames)
     if sizes.clip_size is not None:
@@ -282,7 +282,7 @@ def training_part(device: torch.device, sizes: Sizes) -> dict[str, object]:
 def ray_part(device: torch.device, sizes: Sizes) -> dict[str, object]:
     if importlib.util.find_spec("ray") is None:
         raise Skipped('Ray is not installed (pip install ".[ray]")')
-    from bidastereo.distributed import Job, local_cluster, predict_many
+    from bidastereo.apps.distributed import Job, local_cluster, predict_many
     from bidastereo.io import write_rgb_png
 
     left, right = quick_start_clip(replace(sizes, clip_frames=sizes.ray_frames))

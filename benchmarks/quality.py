@@ -3,15 +3,15 @@
 One run measures one or more checkpoints (``--checkpoint`` and each ``--compare``) side by side,
 each at its recommended settings (or the best of a settings sweep, ``--sweep-clips``), on:
 
-1. **held-out**: clips of the training generator, :mod:`bidastereo.synthetic` (seeds from
+1. **held-out**: clips of the training generator, :mod:`bidastereo.training.synthetic` (seeds from
    ``bidastereo.training.TEST_SEED``, never drawn for training or validation). This measures
    interpolation inside the training distribution;
-2. **unseen**: clips of :mod:`bidastereo.raycast`, ray-cast 3D scenes built on another idea
+2. **unseen**: clips of :mod:`bidastereo.training.raycast`, ray-cast 3D scenes built on another idea
    (perspective, curved surfaces, shading, a forward-moving camera) that training never draws
    from. This measures generalization;
 3. **unseen, photo textures** (``--unseen-photo-clips``): ray-cast clips of the unseen set's seeds
    where a shape wears a real photograph with probability 0.6 (``RaycastOptions(photo_textures=0.6)``:
-   the test photographs of :mod:`bidastereo.photos`, which training never uses). Skipped, saying
+   the test photographs of :mod:`bidastereo.training.photos`, which training never uses). Skipped, saying
    so, where the photographs are missing (the ``train`` extra). This measures real surfaces;
 4. **quick-start**: the README's quick-start clip exactly as 0.2.0's ``bidastereo synth demo/``
    writes it (seed 0, 20 frames of 256x320, :data:`QUICK_START`), a fixed test case;
@@ -65,10 +65,10 @@ import torch
 from bidastereo import StereoVideoModel
 from bidastereo.machine import describe_machine
 from bidastereo.metrics import edge_band, edge_band_epe, flow_consistency_from_frames, photometric_error, sequence_metrics
-from bidastereo.photos import missing_photos
-from bidastereo.raycast import RaycastOptions, generate_scene_clip
-from bidastereo.schedule import make_schedule, plan
-from bidastereo.synthetic import QUICK_START, SceneOptions, generate_clip
+from bidastereo.training.photos import missing_photos
+from bidastereo.training.raycast import RaycastOptions, generate_scene_clip
+from bidastereo.inference.schedule import make_schedule, plan
+from bidastereo.training.synthetic import QUICK_START, SceneOptions, generate_clip
 from bidastereo.training import TEST_SEED, VALIDATION_SEED
 
 #: The settings sweep runs on validation clips at the test size (not the training validation set).

@@ -86,7 +86,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from bidastereo.machine import describe_machine, format_machine
-    from bidastereo.synthetic import SceneOptions, generate_clip, save_clip
+    from bidastereo.training.synthetic import SceneOptions, generate_clip, save_clip
 
     with tempfile.TemporaryDirectory() as temporary:
         folder = Path(temporary)
