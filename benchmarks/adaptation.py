@@ -94,6 +94,8 @@ def main() -> None:
                         help="for the first N clips, also adapt on the first half of the frames and score the second")
     parser.add_argument("--crop", type=lambda s: tuple(int(v) for v in s.split("x")),
                         help="training crop HxW (default: the checkpoint's training size, as adapt's)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="an AdaptOptions field other than the default (repeatable), e.g. --set proxy=0")
     parser.add_argument("--cost-only", action="store_true",
                         help="only time the last --steps on the first clip (seconds a step, peak memory): no scores")
     parser.add_argument("--real", type=Path, help="folder with left/ and right/ real frames (no ground truth)")
@@ -106,7 +108,9 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     model = StereoVideoModel.from_pretrained(args.checkpoint, device="cpu")
-    options = AdaptOptions(crop=args.crop)
+    overrides = {name: float(value) if "." in value or "e" in value else int(value)
+                 for name, value in (item.split("=", 1) for item in args.set)}
+    options = AdaptOptions(crop=args.crop, **overrides)
     report = {"checkpoint": args.checkpoint, "options": options.__dict__, "machine": describe_machine(),
               "date": time.strftime("%Y-%m-%d"), "command": "benchmarks/adaptation.py " + " ".join(sys.argv[1:]), "clips": []}
     scratch = Path(tempfile.mkdtemp(prefix="bidastereo-adapt-bench-"))
