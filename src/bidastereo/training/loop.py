@@ -278,6 +278,13 @@ FAST_6_ABLATION_TEXTURES_RECIPE = replace(FAST_6_ABLATION_BOTH_RECIPE, config="f
 FAST_6_ABLATION_REFINEMENT_RECIPE = replace(
     FAST_6_ABLATION_BOTH_RECIPE, scene=FAST_5_RECIPE.scene, augment=FAST_5_RECIPE.augment,
 )
+#: The fast model's seventh stretch (issue 33): more hours on the photographic data, ``fast-6``'s
+#: recipe from its committed weights (``weights/fast-6-step900.safetensors``), fresh clips (seeds
+#: from 970,000), with a lower peak learning rate for a continuing stretch.
+#: ``bidastereo train runs/fast-7 --recipe fast-7`` (docs/training.md).
+FAST_7_RECIPE = replace(
+    FAST_6_RECIPE, steps=1500, learning_rate=1e-4, seed=970_000, init="weights/fast-6-step900.safetensors",
+)
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
     "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
@@ -287,7 +294,7 @@ RECIPES = {
     "fast-2": FAST_2_RECIPE, "fast-3": FAST_3_RECIPE, "fast-4": FAST_4_RECIPE,
     "fast-5": FAST_5_RECIPE, "fast-6": FAST_6_RECIPE, "fast-6-ablation-both": FAST_6_ABLATION_BOTH_RECIPE,
     "fast-6-ablation-textures": FAST_6_ABLATION_TEXTURES_RECIPE,
-    "fast-6-ablation-refinement": FAST_6_ABLATION_REFINEMENT_RECIPE, "default": Recipe(),
+    "fast-6-ablation-refinement": FAST_6_ABLATION_REFINEMENT_RECIPE, "fast-7": FAST_7_RECIPE, "default": Recipe(),
 }
 
 
