@@ -283,7 +283,7 @@ FAST_6_ABLATION_REFINEMENT_RECIPE = replace(
 #: from 970,000), with a lower peak learning rate for a continuing stretch.
 #: ``bidastereo train runs/fast-7 --recipe fast-7`` (docs/training.md).
 FAST_7_RECIPE = replace(
-    FAST_6_RECIPE, steps=1500, learning_rate=1e-4, seed=970_000, init="weights/fast-6-step900.safetensors",
+    FAST_6_RECIPE, steps=1200, learning_rate=1e-4, seed=970_000, init="weights/fast-6-step900.safetensors",
 )
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
