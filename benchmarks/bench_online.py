@@ -85,20 +85,27 @@ def run_online(model: StereoVideoModel, clip, settings: dict) -> tuple[np.ndarra
     return torch.stack([outputs[index] for index in sorted(outputs)]).numpy(), latencies, seconds
 
 
-def methods(model: StereoVideoModel, lookaheads: list[int], windows: list[int]) -> list[tuple[str, str, dict]]:
-    """``(label, engine, settings)`` of every configuration: the offline stream, then online ones."""
+def methods(
+    model: StereoVideoModel, lookaheads: list[int], windows: list[int], warm: list[int], carry: list[bool]
+) -> list[tuple[str, str, dict]]:
+    """``(label, engine, settings)`` of every configuration: the offline stream, then online ones
+    (for each ``warm_iters`` of ``warm``; a warm start carries every state, so only with carry off)."""
     recommended = model.recommended
     iters = recommended.get("iters", 20)
     stream = {"iters": iters, "window": recommended.get("window", 20), "overlap": recommended.get("overlap")}
     rows = []
-    for carry in (False, True):
-        rows.append((f"stream (offline), window {stream['window']}, carry {'on' if carry else 'off'}", "stream",
-                     {**stream, "schedule": "stream", "carry_state": carry}))  # fmt: skip
-        for window in windows:
-            for lookahead in lookaheads:
-                label = f"online, lookahead {lookahead}, window {window}, carry {'on' if carry else 'off'}"
-                settings = {"iters": iters, "window": window, "lookahead": lookahead, "carry_state": carry}
-                rows.append((label, "online", settings))
+    for carry_state in carry:
+        state = "on" if carry_state else "off"
+        rows.append((f"stream (offline), window {stream['window']}, carry {state}", "stream",
+                     {**stream, "schedule": "stream", "carry_state": carry_state}))  # fmt: skip
+        for warm_iters in warm if not carry_state else [0]:
+            for window in windows:
+                for lookahead in lookaheads:
+                    refinement = "whole window" if not warm_iters else f"warm {warm_iters}"
+                    label = f"online, lookahead {lookahead}, window {window}, {refinement}, carry {state}"
+                    settings = {"iters": iters, "window": window, "lookahead": lookahead, "carry_state": carry_state,
+                                "warm_iters": warm_iters}  # fmt: skip
+                    rows.append((label, "online", settings))
     return rows
 
 
@@ -143,6 +150,10 @@ def main() -> None:
     parser.add_argument("--lookaheads", type=lambda s: [int(v) for v in s.split(",")], default=[0, 1, 2])
     parser.add_argument("--windows", type=lambda s: [int(v) for v in s.split(",")],
                         help="online windows (default: the checkpoint's recommended window)")
+    parser.add_argument("--warm-iters", type=lambda s: [int(v) for v in s.split(",")], default=[0],
+                        help="online warm_iters values (0: the whole window every push), e.g. 0,2,4")
+    parser.add_argument("--carry", type=lambda s: [{"off": False, "on": True}[v] for v in s.split(",")],
+                        default=[False, True], help="carry_state values: off,on (default both)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--json", type=Path, help="write every number here")
     args = parser.parse_args()
@@ -150,7 +161,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     model = StereoVideoModel.from_pretrained(args.checkpoint, device="cpu")
     stream_window = {"window": model.recommended.get("window", 20), "overlap": model.recommended.get("overlap")}
-    configurations = methods(model, args.lookaheads, args.windows or [stream_window["window"]])
+    configurations = methods(model, args.lookaheads, args.windows or [stream_window["window"]], args.warm_iters, args.carry)
     machine = describe_machine()
     print(f"machine: {format_machine(machine)}\n", flush=True)
     report = {"checkpoint": args.checkpoint, "recommended": model.recommended, "machine": machine,

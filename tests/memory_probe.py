@@ -1,7 +1,8 @@
 """Peak resident memory of streaming N synthetic frames (a subprocess of test_streaming).
 
-Usage: ``python memory_probe.py NUM_FRAMES [online]`` prints the peak RSS in KiB; ``online``
-pushes the frames one pair at a time into ``model.online(lookahead=1)`` instead. Frames come
+Usage: ``python memory_probe.py NUM_FRAMES [online|online-warm]`` prints the peak RSS in KiB;
+``online`` pushes the frames one pair at a time into ``model.online(lookahead=1)`` instead,
+``online-warm`` into ``model.online(lookahead=1, warm_iters=2)``. Frames come
 from a generator, so the only thing that could grow with N is what the engine keeps.
 """
 
@@ -22,8 +23,9 @@ def main() -> None:
     count = int(sys.argv[1])
     torch.set_num_threads(1)
     model = tiny_model()
-    if sys.argv[2:] == ["online"]:
-        live = model.online(lookahead=1, iters=2, window=4, carry_state=True)
+    if sys.argv[2:] in (["online"], ["online-warm"]):
+        warm = sys.argv[2] == "online-warm"
+        live = model.online(lookahead=1, iters=2, window=4, carry_state=not warm, warm_iters=2 if warm else 0)
         emitted = sum(len(live.push(left, right)) for left, right in zip(frames(count, 1), frames(count, 2)))
         emitted += len(live.close())
     else:

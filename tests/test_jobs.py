@@ -23,6 +23,7 @@ import torch
 
 from bidastereo import StereoVideoModel
 from bidastereo.errors import BiDAStereoError
+from bidastereo.io import open_stereo
 from bidastereo.apps.jobs import (
     MOTION_STATE_FOLDER,
     NetworkSettings,
@@ -152,6 +153,25 @@ def test_an_online_job_records_its_lookahead_and_resumes_from_the_first_frame(
     report = run_prediction(PredictionJob(**{**job.__dict__, "existing": "resume"}), compact)
     assert report.start == 0 and report.files_written == 1
     assert {path.name: path.read_bytes() for path in disparity_files(tmp_path / "out")} == files
+
+
+def test_a_warm_online_job_records_warm_iters_and_writes_what_predict_computes(
+    clip: Path, compact: StereoVideoModel, tmp_path: Path
+):
+    network = NetworkSettings(window=4, schedule="online", lookahead=1, warm_iters=2)
+    job = PredictionJob(
+        clip / "left", clip / "right", tmp_path / "out", "bidastereo-compact", network=network, frames=range(0, 6),
+        threads=1,
+    )
+    run_prediction(job, compact)
+    recorded = json.loads((tmp_path / "out" / "predict.json").read_text())
+    assert (recorded["lookahead"], recorded["warm_iters"]) == (1, 2)
+    frames = sorted(disparity_files(tmp_path / "out"))
+    # The job reads past its last frame for its lookahead, as a prediction of the whole clip does.
+    wanted = compact.predict(open_stereo(clip / "left", clip / "right"), schedule="online", window=4, lookahead=1,
+                             warm_iters=2).disparity  # fmt: skip
+    for index, path in enumerate(frames):  # the job runs on one thread: other float sums than this process's
+        np.testing.assert_allclose(np.load(path), wanted[index].numpy(), atol=1e-4, rtol=0, err_msg=path.name)
 
 
 @pytest.mark.parametrize(

@@ -101,11 +101,13 @@ def test_predict_reads_a_side_by_side_camera(side_by_side: Path, tmp_path: Path,
     monkeypatch.setattr(StereoVideoModel, "from_pretrained", classmethod(lambda cls, *a, **k: tiny_model()))
     out = tmp_path / "out"
     arguments = ["predict", "--sbs-camera", str(side_by_side), "--checkpoint", __file__, "--out", str(out),
-                 "--iters", "2", "--window", "3", "--lookahead", "2", "--flow", "dis", "--threads", "1"]  # fmt: skip
+                 "--iters", "2", "--window", "3", "--lookahead", "2", "--flow", "dis", "--threads", "1",
+                 "--warm-iters", "2"]  # fmt: skip
     assert cli.main(arguments) == 0
     summary = capsys.readouterr().out
     assert "captured" in summary and "dropped" in summary and "latency (capture to disparity): median" in summary
     assert "lookahead 2 frames" in summary
+    assert json.loads((out / "predict.json").read_text())["warm_iters"] == 2
 
 
 @pytest.mark.parametrize(

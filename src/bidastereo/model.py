@@ -303,6 +303,7 @@ class StereoVideoModel:
         on_motion_states: Callable[[int, Mapping[int, Tensor]], None] | None = None,
         refine_from: int = 0,
         lookahead: int | None = None,
+        warm_iters: int | None = None,
     ) -> Iterator[tuple[int, Disparity]]:
         """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
 
@@ -323,11 +324,11 @@ class StereoVideoModel:
         Windows that start before frame ``refine_from`` only compute the features and flows
         the later windows reuse, and yield nothing (the warm-up windows of such a restart); the
         first window after them yields from its first frame on, as a video's first window does.
-        ``schedule="online"`` (with ``lookahead``) is the engine of :meth:`online` over the input,
-        and takes none of those three.
+        ``schedule="online"`` (with ``lookahead`` and ``warm_iters``) is the engine of :meth:`online`
+        over the input, and takes none of those three.
         """
         plan, options, backend = self._settings(
-            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead
+            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead, warm_iters
         )
         if isinstance(refine_from, bool) or not isinstance(refine_from, int) or refine_from < 0:
             raise InputError(f"refine_from must be a frame index (an integer >= 0), got {refine_from!r}")
@@ -387,6 +388,7 @@ class StereoVideoModel:
         allow_tf32: bool = False,
         progress: bool | ProgressCallback | None = None,
         lookahead: int | None = None,
+        warm_iters: int | None = None,
     ) -> DisparityResult:
         """Disparity of every frame of a stereo video, ``result.disparity`` ``[T, H, W]``.
 
@@ -407,6 +409,9 @@ class StereoVideoModel:
           ``"online"`` (a window ending at every frame, as :meth:`online` runs it).
         * ``lookahead``: ``"online"`` only: frames a frame waits for (default 1; 0 is causal).
           ``"online"``'s ``window`` defaults to 5, not the checkpoint's (docs/streaming.md measures both).
+        * ``warm_iters``: ``"online"`` only: ``k > 0`` continues the frames a push shares with the
+          previous one with ``k`` finest-scale iterations instead of refining the window from the
+          start; ``0`` refines every window through the whole cascade (default 0; docs/streaming.md).
         * ``flow``: a backend name or instance for this call (default: the model's).
         * ``precision``: ``"fp32"`` (the exact function, default), ``"bf16"`` (CPU and CUDA; 2.1x
           the frames/s of fp32 measured on an AMD EPYC with AVX-512 BF16 and no AMX, a gain that
@@ -419,7 +424,7 @@ class StereoVideoModel:
         * ``progress``: ``True`` for a tqdm bar, or a callable ``(frames_done, total_or_None)``.
         """
         plan, options, backend = self._settings(
-            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead
+            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead, warm_iters
         )
         start = time.perf_counter()
         frames = [disparity for _, disparity in self._stream(left, right, plan, options, backend, progress)]
@@ -434,7 +439,7 @@ class StereoVideoModel:
             "precision": options.precision,
             "allow_tf32": options.allow_tf32,
             "device": str(self.device),
-        } | ({"lookahead": plan.lookahead} if plan.name == "online" else {})
+        } | ({"lookahead": plan.lookahead, "warm_iters": plan.warm_iters} if plan.name == "online" else {})
         geometry = left.geometry if isinstance(left, RectifiedStereo) and right is None else None
         return DisparityResult(torch.stack(frames), settings, elapsed, geometry)
 
@@ -448,6 +453,7 @@ class StereoVideoModel:
         flow: str | FlowBackend | None = None,
         precision: str = "fp32",
         allow_tf32: bool = False,
+        warm_iters: int | None = None,
     ) -> OnlineStream:
         """A live stream: ``push(left, right)`` one pair at a time, each returning the
         ``(index, disparity)`` that became final with it; ``close()`` returns the rest.
@@ -455,12 +461,15 @@ class StereoVideoModel:
         Frame ``t``'s disparity comes back from the push of frame ``t + lookahead`` (default 1:
         from the next push; ``0``: from its own push, the causal case); a push costs one encoder
         pass, one flow pair and the refinement of the window of ``window`` frames (default 5)
-        ending at the new frame (docs/streaming.md measured both defaults). The other settings
-        are :meth:`predict`'s; those left ``None`` take the checkpoint's recommendation where it
-        applies to this schedule (``iters``), else the defaults. Settings are checked here, frames as they are pushed.
+        ending at the new frame (docs/streaming.md measured both defaults); with ``warm_iters=k > 0``
+        the refinement instead continues the frames shared with the previous push for ``k``
+        iterations at the finest scale, the new frame starting from its predecessor's state. The
+        other settings are :meth:`predict`'s; those left ``None`` take the checkpoint's
+        recommendation where it applies to this schedule (``iters``), else the defaults. Settings
+        are checked here, frames as they are pushed.
         """
         plan, options, backend = self._settings(
-            iters, window, None, carry_state, "online", flow, precision, allow_tf32, lookahead
+            iters, window, None, carry_state, "online", flow, precision, allow_tf32, lookahead, warm_iters
         )
         return OnlineStream(plan, self.network, backend, self.device, options)
 
@@ -551,15 +560,18 @@ class StereoVideoModel:
         precision: str,
         allow_tf32: bool = False,
         lookahead: int | None = None,
+        warm_iters: int | None = None,
     ) -> tuple[Schedule, WindowOptions, FlowBackend]:
         """Fill in the settings not given, then validate every one before any work.
 
         One clear error for the first bad one."""
         chosen = resolve_settings(
             self.recommended, iters=iters, window=window, overlap=overlap, carry_state=carry_state, schedule=schedule,
-            lookahead=lookahead,
+            lookahead=lookahead, warm_iters=warm_iters,
         )
         iters, plan, carry_state = check_settings(**chosen)
+        if self._engine is not None and getattr(plan, "warm_iters", 0):
+            raise InputError(f"engine={self.engine!r} runs whole windows; warm_iters needs engine='pytorch'")
         if self._engine is not None and precision == "auto":
             precision = "fp32"  # the graph's only precision
         precision = resolve_precision(precision, self.device)

@@ -167,6 +167,7 @@ def network_options(arguments: argparse.Namespace) -> NetworkSettings:
         precision=arguments.precision,
         device=arguments.device,
         lookahead=arguments.lookahead,
+        warm_iters=arguments.warm_iters,
         engine=arguments.engine,
     )
 
@@ -918,6 +919,11 @@ def add_prediction_options(run: argparse.ArgumentParser) -> None:
     run.add_argument(
         "--lookahead", type=non_negative_integer,
         help="online schedule: frames a frame waits for before its disparity is final (default 1; 0: causal)",
+    )
+    run.add_argument(
+        "--warm-iters", type=non_negative_integer,
+        help="online schedule: each push continues the frames it shares with the previous one for this many "
+        "finest-scale iterations (0: refine every window through the whole cascade; docs/streaming.md)",
     )
     run.add_argument(
         "--flow", choices=registered_flow_backends(), help="default: the checkpoint's (raft for the authors')"

@@ -126,6 +126,7 @@ class NetworkSettings:
     precision: str = "fp32"
     device: str | None = None  # None: CUDA, else MPS, else the CPU
     lookahead: int | None = None  # the "online" schedule's only (None there: settings.DEFAULT_LOOKAHEAD)
+    warm_iters: int | None = None  # the "online" schedule's only (None there: settings.DEFAULT_WARM_ITERS)
     engine: str = "pytorch"  # or "onnxruntime" (bidastereo.export.engine)
 
 
@@ -341,6 +342,7 @@ def network_settings(network: NetworkSettings, trained: TrainedMetadata | None) 
         carry_state=network.carry_state,
         schedule=network.schedule,
         lookahead=network.lookahead,
+        warm_iters=network.warm_iters,
     )
     iters, schedule, carry_state = check_settings(**chosen)
     return schedule, {
@@ -351,7 +353,8 @@ def network_settings(network: NetworkSettings, trained: TrainedMetadata | None) 
         "schedule": schedule.name,
         "flow": network.flow or (trained.flow if trained is not None else "raft"),
         "precision": network.precision,
-    } | ({"lookahead": schedule.lookahead} if schedule.name == "online" else {}) | (  # earlier runs recorded neither
+    } | ({"lookahead": schedule.lookahead, "warm_iters": schedule.warm_iters} if schedule.name == "online" else {}) | (
+        # earlier runs recorded none of these
         {"engine": network.engine} if network.engine != "pytorch" else {}
     )
 
@@ -380,7 +383,7 @@ def run_settings(
         "baseline": options.baseline,
         "viz_max": options.viz_max,
         "rectification": _rectification_record(job),
-    } | {key: network[key] for key in ("lookahead", "engine") if key in network} | dict(extra or {})
+    } | {key: network[key] for key in ("lookahead", "warm_iters", "engine") if key in network} | dict(extra or {})
 
 
 def _rectification_record(job: PredictionJob) -> dict[str, object] | None:
@@ -632,6 +635,7 @@ def run_prediction(
             carry_state=prepared.settings["carry_state"],
             schedule=prepared.settings["schedule"],
             lookahead=prepared.settings.get("lookahead"),
+            warm_iters=prepared.settings.get("warm_iters"),
             precision=prepared.settings["precision"],
             motion_states=injected,
             on_motion_states=store if states.enabled else None,

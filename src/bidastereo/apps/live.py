@@ -124,7 +124,7 @@ def run_live(job: LiveJob, model: StereoVideoModel | None = None) -> LiveReport:
             )
         live = model.online(
             lookahead=settings["lookahead"], window=settings["window"], iters=settings["iters"],
-            carry_state=settings["carry_state"], precision=settings["precision"],
+            carry_state=settings["carry_state"], precision=settings["precision"], warm_iters=settings["warm_iters"],
         )  # fmt: skip
         return _predict_live(live, source, writer, resize, job)
     finally:

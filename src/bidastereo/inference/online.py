@@ -50,7 +50,7 @@ class OnlineStream:
         self._network, self._flow, self._device, self._options = network, flow, device, options
         self._runner: WindowRunner | None = None
         self._first: tuple[torch.Size, str] | None = None  # the first frame's (3, H, W) and dtype
-        self._last: tuple[Window, Tensor] | None = None  # the newest window run and its output
+        self._last: tuple[Window, Tensor | None] | None = None  # the newest window run and its output (None: warm)
         self.frames_pushed = 0
         self._next_emitted = 0  # the first frame not returned yet
         self.closed = False
@@ -88,11 +88,19 @@ class OnlineStream:
             self._runner.run(Window(-1, tuple(range(index + 1))), refine=False)  # its features and flow
             return []
         window = schedule.window(index - schedule.first_end, None)
-        output = self._runner.run(window)
-        self._last = (window, output)
-        self._runner.forget_before(index + 2 - schedule.window_size)  # the next window's first frame
         final = schedule.emitted(window, schedule.window(window.index + 1, None), None)
-        return self._take(window, output, window.start + final.stop)
+        stop = window.start + final.stop  # the frames before it are final now
+        warm_iters = schedule.warm_iters
+        if not warm_iters:
+            output = self._runner.run(window)
+            self._last = (window, output)
+        else:  # only the frames that become final are upsampled; the others wait in the runner
+            positions = range(self._next_emitted - window.start, final.stop)
+            output = self._runner.run(window, positions=positions, warm_iters=warm_iters)
+            window = Window(window.index, tuple(range(self._next_emitted, stop)))
+            self._last = (window, None)
+        self._runner.forget_before(index + 2 - schedule.window_size)  # the next window's first frame
+        return self._take(window, output, stop)
 
     def close(self) -> list[tuple[int, Disparity]]:
         """End the stream: the frames not returned yet (the last window owns them); then ``[]``."""
@@ -106,6 +114,9 @@ class OnlineStream:
             window = self.schedule.window(0, self.frames_pushed)
             self._last = (window, self._runner.run(window))
         window, output = self._last
+        if output is None:  # warm pushes: the frames still waiting, from where the last push left them
+            window = Window(window.index, tuple(range(self._next_emitted, self.frames_pushed)))
+            output = self._runner.outputs(list(window.frames)) if window.frames else None
         frames = self._take(window, output, self.frames_pushed)
         self._runner.forget_before(None)
         self._runner, self._last = None, None

@@ -330,6 +330,11 @@ class OnlineSchedule(Schedule):
     name: ClassVar[str] = "online"
     window_size: int
     lookahead: int
+    #: ``0``: every push refines its window through the whole cascade (the exact schedule above).
+    #: ``k > 0``: a push continues the frames it shares with the previous one from where that push
+    #: left them, with ``k`` iterations at the finest scale, and starts the new frame from its
+    #: predecessor's state (a warm start; docs/streaming.md). The windows and owners are the same.
+    warm_iters: int = 0
 
     def __post_init__(self) -> None:
         window_size = _integer(self.window_size, "window")
@@ -342,6 +347,13 @@ class OnlineSchedule(Schedule):
             )
         object.__setattr__(self, "window_size", window_size)
         object.__setattr__(self, "lookahead", lookahead)
+        warm_iters = _integer(self.warm_iters, "warm_iters")
+        if warm_iters < 0:
+            raise InputError(
+                f"warm_iters must be an integer >= 0 (finest-scale iterations per push; 0: the whole cascade "
+                f"every push), got {warm_iters}"
+            )
+        object.__setattr__(self, "warm_iters", warm_iters)
 
     @property
     def centre(self) -> int:
@@ -391,14 +403,19 @@ _SCHEDULES: tuple[str, ...] = (StreamSchedule.name, OfficialSchedule.name, Onlin
 
 
 def make_schedule(
-    name: str, window: SupportsIndex, overlap: SupportsIndex | None = None, lookahead: SupportsIndex | None = None
+    name: str,
+    window: SupportsIndex,
+    overlap: SupportsIndex | None = None,
+    lookahead: SupportsIndex | None = None,
+    warm_iters: SupportsIndex | None = None,
 ) -> Schedule:
     """The schedule ``name`` (``"stream"``, ``"official"`` or ``"online"``) with windows of ``window`` frames.
 
     ``"stream"`` needs ``window >= 1`` and ``0 <= overlap < window``; ``overlap=None`` means
     ``max(1, window // 5)`` for ``window > 1``, else 0. ``"official"`` needs an even
     ``window >= 2`` (the authors' ``kernel_size``) and ``overlap=None``. ``"online"`` needs
-    ``window >= 1``, ``overlap=None`` and ``lookahead >= 0`` (``None``: 0); ``lookahead`` belongs to
+    ``window >= 1``, ``overlap=None``, ``lookahead >= 0`` and ``warm_iters >= 0`` (``None``: 0 for
+    both; :attr:`OnlineSchedule.warm_iters`); ``lookahead`` and ``warm_iters`` belong to
     ``"online"`` only. Raises :class:`InputError` naming the bad value and what is allowed.
     """
     if name == OnlineSchedule.name:
@@ -407,9 +424,13 @@ def make_schedule(
                 f"the 'online' schedule has no overlap setting (a window ends at every frame), got "
                 f"overlap={overlap!r}; leave it None"
             )
-        return OnlineSchedule(_integer(window, "window"), 0 if lookahead is None else _integer(lookahead, "lookahead"))
-    if lookahead is not None and name in _SCHEDULES:
-        raise InputError(f"lookahead applies to the 'online' schedule only, got lookahead={lookahead!r} with {name!r}")
+        return OnlineSchedule(
+            _integer(window, "window"), 0 if lookahead is None else _integer(lookahead, "lookahead"),
+            0 if warm_iters is None else warm_iters,
+        )
+    for setting, value in (("lookahead", lookahead), ("warm_iters", warm_iters)):
+        if value is not None and name in _SCHEDULES:
+            raise InputError(f"{setting} applies to the 'online' schedule only, got {setting}={value!r} with {name!r}")
     if name == StreamSchedule.name:
         window_size = _integer(window, "window")
         if overlap is None:

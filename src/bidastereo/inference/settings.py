@@ -28,6 +28,9 @@ DEFAULT_LOOKAHEAD = 1
 #: the offline schedules'): 5 frames measured as good as 10 online (EPE and TEPE within 2%) at 1.7x
 #: the frames/s, since every push refines a whole window (docs/streaming.md).
 DEFAULT_ONLINE_WINDOW = 5
+#: The ``"online"`` schedule's warm start when a call gives none (``0``: every push refines its
+#: window through the whole cascade; docs/streaming.md measures both).
+DEFAULT_WARM_ITERS = 0
 
 
 def resolve_settings(
@@ -39,6 +42,7 @@ def resolve_settings(
     carry_state: bool | None = None,
     schedule: str | None = None,
     lookahead: int | None = None,
+    warm_iters: int | None = None,
 ) -> dict[str, object]:
     """The settings a call uses: each one given (not None), else recommended, else the default.
 
@@ -49,7 +53,7 @@ def resolve_settings(
     only when it is even (the authors' ``kernel_size``); ``"online"`` takes :data:`DEFAULT_ONLINE_WINDOW`
     (a recommended window is the offline schedules'). ``lookahead`` is in the result only
     when given or with ``"online"`` (default :data:`DEFAULT_LOOKAHEAD`; checkpoints recommend
-    none). Values are not validated here.
+    none); so is ``warm_iters`` (default :data:`DEFAULT_WARM_ITERS`). Values are not validated here.
     """
 
     def chosen(name: str, given: object) -> object:
@@ -82,19 +86,21 @@ def resolve_settings(
     }
     if lookahead is not None or schedule == "online":
         settings["lookahead"] = DEFAULT_LOOKAHEAD if lookahead is None else lookahead
+    if warm_iters is not None or schedule == "online":
+        settings["warm_iters"] = DEFAULT_WARM_ITERS if warm_iters is None else warm_iters
     return settings
 
 
 def check_settings(
     *, iters: object, window: object, overlap: object, carry_state: object, schedule: object,
-    lookahead: object = None,
+    lookahead: object = None, warm_iters: object = None,
 ) -> tuple[int, Schedule, bool]:
     """Check inference settings together; return ``(iters, schedule, carry_state)``.
 
     One :class:`InputError` for the first bad value: ``iters`` an even integer >= 2,
-    ``carry_state`` True, False or None (off), ``schedule``/``window``/``overlap``/``lookahead``
+    ``carry_state`` True, False or None (off), ``schedule``/``window``/``overlap``/``lookahead``/``warm_iters``
     as :func:`~bidastereo.schedule.make_schedule` takes them, and ``carry_state=True`` only with
-    ``"stream"`` or ``"online"``. Calls and checkpoints' recommendations are checked by this one function.
+    ``"stream"`` or ``"online"`` without ``warm_iters``. Calls and checkpoints' recommendations are checked by this one function.
     """
     given = iters
     try:
@@ -105,9 +111,14 @@ def check_settings(
         raise InputError(f"iters must be an even integer >= 2, got {given!r} (half of them run at 1/16 and 1/8)")
     if carry_state is not None and not isinstance(carry_state, bool):
         raise InputError(f"carry_state must be True, False or None, got {carry_state!r}")
-    plan = make_schedule(schedule, window, overlap, lookahead)
+    plan = make_schedule(schedule, window, overlap, lookahead, warm_iters)
     if carry_state and plan.name == "official":
         raise InputError(
             "carry_state=True needs schedule='stream' or 'online': the official schedule's windows are independent"
+        )
+    if carry_state and getattr(plan, "warm_iters", 0):
+        raise InputError(
+            "carry_state=True has no effect with warm_iters: a warm push carries every frame's whole state; "
+            "set warm_iters=0 to carry the motion state into windows refined from the start"
         )
     return iters, plan, bool(carry_state)

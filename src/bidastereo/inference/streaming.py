@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from ..flow.base import FlowBackend, check_flow_output
-from ..network import BiDAStereoNet
+from ..network import BiDAStereoNet, RefinementState
 from ..ops import Padding, owned
 from ..precision import arithmetic
 from .schedule import Schedule, Window
@@ -61,6 +61,7 @@ class WindowRunner:
         self.features: dict[int, tuple[Tensor, Tensor]] = {}  # frame -> (left, right) [1, C, h4, w4]
         self.flows: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}  # (frame, next frame) -> (forward, backward)
         self.states: dict[int, Tensor] = {}  # frame -> motion state at the end of 1/16 [1, state, h16, w16]
+        self.refined: dict[int, RefinementState] = {}  # frame -> where its finest-scale iterations ended (warm starts)
 
     def add_frame(self, index: int, left: Tensor, right: Tensor) -> None:
         self.images[index] = (self.padding.pad(left), self.padding.pad(right))
@@ -68,7 +69,7 @@ class WindowRunner:
     def forget_before(self, frame: int | None) -> None:
         """Drop everything about frames before ``frame`` (``None``: everything); what is kept is
         copied out of the window's batches, which would otherwise stay alive for its sake."""
-        for cache in (self.images, self.features, self.states):
+        for cache in (self.images, self.features, self.states, self.refined):
             for key in [k for k in cache if frame is None or k < frame]:
                 del cache[key]
         for key in [k for k in self.flows if frame is None or k[0] < frame]:
@@ -80,12 +81,58 @@ class WindowRunner:
                 cache[key] = (owned(pair[0]), owned(pair[1]))
         for key, state in self.states.items():
             self.states[key] = owned(state)
+        for key, refined in self.refined.items():
+            self.refined[key] = RefinementState(*(owned(x) for x in (refined.disparity_flow, refined.hidden, refined.motion_state)))
 
     @torch.inference_mode()
-    def run(self, window: Window, *, refine: bool = True) -> Tensor | None:
-        """The window's disparities ``[len(window), H, W]`` (float32, CPU, cropped); with
-        ``refine=False`` only the features and flows the next window reuses, in the batches a
-        full run computes them in, and ``None``."""
+    def run(
+        self, window: Window, *, refine: bool = True, positions: range | None = None, warm_iters: int | None = None
+    ) -> Tensor | None:
+        """The window's disparities ``[len(window), H, W]`` (float32, CPU, cropped), or those at
+        ``positions`` only; with ``refine=False`` only the features and flows the next window
+        reuses, in the batches a full run computes them in, and ``None``.
+
+        With ``warm_iters``, a window whose frames but the last all ended a run before continues
+        them for that many iterations (:meth:`warm_start`); any other runs the whole cascade and
+        keeps where each frame ended, for the next."""
+        if refine and warm_iters and self._can_continue(window.frames):
+            return self.warm_start(window, warm_iters, positions)
+        output = self._run(window, refine=refine, keep_refined=bool(warm_iters))
+        return output if output is None or positions is None else output[positions.start : positions.stop]
+
+    def _can_continue(self, frames: tuple[int, ...]) -> bool:
+        return len(frames) > 1 and frames[-1] not in self.refined and all(f in self.refined for f in frames[:-1])
+
+    def warm_start(self, window: Window, iters: int, positions: range | None = None) -> Tensor:
+        """A push's window from where the last one left it (docs/streaming.md): the frames it shares
+        with it continue, the new last frame starts from its predecessor's state brought onto it
+        along the flow, and all run ``iters`` iterations at the finest scale together; only
+        the outputs at ``positions`` (default: all) are upsampled."""
+        frames = window.frames
+        positions = range(len(frames)) if positions is None else positions
+        with arithmetic(self.options.precision, self.device, allow_tf32=self.options.allow_tf32):
+            self._encode([f for f in frames if f not in self.features])
+            forward, backward = self._pair_flows(frames)
+            left = torch.cat([self.features[f][0] for f in frames])
+            right = torch.cat([self.features[f][1] for f in frames])
+            new = self.network.start_next_frame(self.refined[frames[-2]], self.features[frames[-1]][0], forward[-1:])
+            start = RefinementState.cat([*(self.refined[f] for f in frames[:-1]), new])
+            ended = self.network.continue_refinement(left, right, forward, backward, len(frames), iters, start)
+            for position, frame in enumerate(frames):
+                self.refined[frame] = ended[position : position + 1]
+            return self.outputs([frames[p] for p in positions])
+
+    @torch.inference_mode()
+    def outputs(self, frames: list[int]) -> Tensor:
+        """The disparities ``[len(frames), H, W]`` of frames from where their last run left them (warm starts)."""
+        with arithmetic(self.options.precision, self.device, allow_tf32=self.options.allow_tf32):
+            images = None
+            if self.network.refinement is not None:
+                images = tuple(torch.stack([self.images[f][side] for f in frames]).to(self.device) for side in (0, 1))
+            flow = self.network.upsample(RefinementState.cat([self.refined[f] for f in frames]), images)
+        return self.padding.crop(flow[:, 0].abs()).to("cpu", torch.float32)
+
+    def _run(self, window: Window, *, refine: bool, keep_refined: bool = False) -> Tensor | None:
         frames = window.frames
         if not self.options.share_between_windows:
             self.features.clear()
@@ -116,6 +163,9 @@ class WindowRunner:
                     images=images,
                 )
                 disparity, states = output.disparity_flow[:, 0].abs(), output.motion_state_1_16
+                if keep_refined:
+                    for position, frame in enumerate(frames):
+                        self.refined[frame] = output.finest[position : position + 1]
         if self.options.carry_state:
             for position, frame in enumerate(frames):
                 self.states[frame] = states[position : position + 1]

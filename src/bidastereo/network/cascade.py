@@ -14,12 +14,36 @@ from jaxtyping import Float
 from torch import Tensor, nn
 
 from ..config import BiDAStereoConfig
-from ..ops import convex_upsample, resize, resize_flow
+from ..ops import convex_upsample, resize, resize_flow, warp
 from ..typing import Features
 from .alignment import TripleFrameCorrelation, align_neighbours
 from .encoder import ResidualEncoder
 from .refinement import EdgeRefinement
 from .update import MotionPropagationUpdate
+
+
+@dataclass(frozen=True)
+class RefinementState:
+    """Where the finest scale's iterations left each frame (``[bT, ...]`` at that scale).
+
+    What a warm start continues from (:meth:`BiDAStereoNet.continue_refinement`), and what
+    :meth:`BiDAStereoNet.upsample` turns into the output: ``disparity_flow`` is the signed flow
+    ``[bT, 2, h, w]`` before the convex upsampling (disparity = -x), ``hidden`` the GRU state,
+    ``motion_state`` the motion state ``M``.
+    """
+
+    disparity_flow: Tensor
+    hidden: Tensor
+    motion_state: Tensor
+
+    def __getitem__(self, frames: slice | list[int]) -> RefinementState:
+        """The state of some frames (a slice or a list of positions along ``bT``)."""
+        return RefinementState(self.disparity_flow[frames], self.hidden[frames], self.motion_state[frames])
+
+    @staticmethod
+    def cat(states: list[RefinementState]) -> RefinementState:
+        """Frames' states joined along ``bT``, in order."""
+        return RefinementState(*(torch.cat([getattr(s, name) for s in states]) for name in ("disparity_flow", "hidden", "motion_state")))
 
 
 @dataclass(frozen=True)
@@ -29,6 +53,7 @@ class CascadeOutput:
     disparity_flow: Tensor  # [bT, 1, H, W] signed x flow of the last iteration, refined if configured (disparity = -x)
     predictions: tuple[Tensor, ...]  # every iteration's [bT, 1, H, W] (then the refined one), only if asked for
     motion_state_1_16: Tensor  # [bT, 48, h16, w16] motion state at the end of the coarsest (1/16) stage
+    finest: RefinementState  # where the finest scale's iterations ended, before upsampling
 
 
 @dataclass(frozen=True)
@@ -100,7 +125,10 @@ class BiDAStereoNet(nn.Module):
                 size = scale.hidden.shape[-2:]
                 disparity = resize_flow(upsampled, size, size[0] / upsampled.shape[-2])
                 state = resize(state, size)
-            upsampled, state = self._run_scale(scale, count, disparity, state, frames, predictions, full_size)
+            finest, upsampled = self._run_scale(
+                scale, count, disparity, scale.hidden, state, frames, predictions, full_size, upsample=True
+            )
+            state = finest.motion_state
             if index == 0:
                 state_coarsest = state  # what a carrying caller starts the next window from
         final = upsampled[:, :1]
@@ -108,43 +136,99 @@ class BiDAStereoNet(nn.Module):
             final = -self.refinement(-final, *images)
             if predictions is not None:
                 predictions.append(final)
-        return CascadeOutput(final, tuple(predictions or ()), state_coarsest)
+        return CascadeOutput(final, tuple(predictions or ()), state_coarsest, finest)
+
+    def continue_refinement(
+        self,
+        left_features: Features,
+        right_features: Features,
+        flow_forward: Float[Tensor, "batch_pairs 2 height width"],
+        flow_backward: Float[Tensor, "batch_pairs 2 height width"],
+        frames: int,
+        iters: int,
+        start: RefinementState,
+    ) -> RefinementState:
+        """``iters`` more iterations at the finest scale from ``start`` (a warm start; docs/streaming.md).
+
+        The window's features and flows are :meth:`refine`'s; the coarser scales are not run.
+        The correlation windows alternate from ``1x9`` as in every stage, so two calls of an even
+        ``iters`` each compute what one call of their sum does (tested).
+        """
+        scale = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames, finest_only=True)[0]
+        finest, _ = self._run_scale(
+            scale, iters, start.disparity_flow, start.hidden, start.motion_state, frames, None, (0, 0), upsample=False
+        )
+        return finest
+
+    def start_next_frame(
+        self,
+        previous: RefinementState,
+        left_features: Features,
+        flow_forward: Float[Tensor, "1 2 height width"],
+    ) -> RefinementState:
+        """A frame's warm start from its predecessor's state: that disparity and motion state
+        brought onto it along the flow (``flow_forward``: predecessor to frame, at 1/4, as the
+        alignment uses it), and the fresh GRU state of its own features, as each stage starts."""
+        pool = self.config.stereo.scales[-1] // 4
+        hidden = _pool(torch.tanh(left_features[:, : self.config.stereo.hidden_dim]), pool)
+        size = hidden.shape[-2:]
+        flow = flow_forward if pool == 1 else resize_flow(flow_forward, size, 1 / pool)
+        disparity = warp(previous.disparity_flow, flow.to(previous.disparity_flow.dtype))
+        return RefinementState(disparity, hidden, warp(previous.motion_state, flow.to(previous.motion_state.dtype)))
+
+    def upsample(
+        self,
+        state: RefinementState,
+        images: tuple[Float[Tensor, "batch_frames 3 full_height full_width"], Float[Tensor, "batch_frames 3 full_height full_width"]] | None = None,
+    ) -> Float[Tensor, "batch_frames 1 full_height full_width"]:
+        """The output of a finest-scale state: convex upsampling, then the edge refinement if configured
+        (``images`` as :meth:`refine` takes them). Of :meth:`refine`'s ``finest`` it is its ``disparity_flow``."""
+        if self.refinement is not None and images is None:
+            raise ValueError("this network has an edge refinement (config.stereo.refinement): upsample() needs images=(left, right)")
+        mask = self.update_block.upsampling_mask(state.hidden)
+        final = convex_upsample(state.disparity_flow, mask, self.config.stereo.upsample_rate)[:, :1]
+        return final if self.refinement is None else -self.refinement(-final, *images)
 
     def _run_scale(
         self,
         scale: Scale,
         count: int,
         disparity: Tensor,
+        hidden: Tensor,
         state: Tensor | None,
         frames: int,
         predictions: list[Tensor] | None,
         full_size: tuple[int, int],
-    ) -> tuple[Tensor, Tensor]:
-        """``count`` iterations at one scale -> (convex-upsampled disparity, motion state)."""
+        *,
+        upsample: bool,
+    ) -> tuple[RefinementState, Tensor | None]:
+        """``count`` iterations at one scale -> (where they end, the convex-upsampled disparity if ``upsample``)."""
         rate = self.config.stereo.upsample_rate
-        hidden = scale.hidden
+        upsampled = None
         for step in range(count):
             window = self.config.stereo.correlation_windows[step % 2]  # 1x9 on even, 3x3 on odd steps
             disparity = torch.stack((disparity[:, 0], torch.zeros_like(disparity[:, 1])), dim=1)  # search along x
             corr = scale.correlation(disparity, window)
-            upsample = predictions is not None or step == count - 1
+            with_mask = predictions is not None or (upsample and step == count - 1)
             hidden, mask, delta, state = self.update_block(
                 hidden, scale.context, corr, disparity, state, scale.flow_forward, scale.flow_backward, frames,
-                with_mask=upsample,
+                with_mask=with_mask,
             )
             disparity = disparity + delta
-            if upsample:
+            if with_mask:
                 upsampled = convex_upsample(disparity, mask, rate)
             if predictions is not None:
                 factor = full_size[0] // upsampled.shape[-2]
                 full = upsampled if factor == 1 else factor * resize(upsampled, full_size)
                 predictions.append(full[:, :1])
-        return upsampled, state
+        return RefinementState(disparity, hidden, state), upsampled
 
     def build_scales(
-        self, left: Tensor, right: Tensor, flow_forward: Tensor, flow_backward: Tensor, frames: int
+        self, left: Tensor, right: Tensor, flow_forward: Tensor, flow_backward: Tensor, frames: int,
+        *, finest_only: bool = False,
     ) -> tuple[Scale, ...]:
-        """Right bank, context and flows at each of ``config.stereo.scales``, coarse to fine (spec 3)."""
+        """Right bank, context and flows at each of ``config.stereo.scales``, coarse to fine (spec 3);
+        ``finest_only``: at the finest one only."""
         stereo = self.config.stereo
         from_previous, from_next = align_neighbours(right, flow_forward, flow_backward, frames)
         bank = (right, from_previous, from_next)
@@ -152,7 +236,7 @@ class BiDAStereoNet(nn.Module):
         hidden, context = torch.tanh(hidden), torch.relu(context)
         h4, w4 = left.shape[-2:]
         scales = []
-        for pool in (scale // 4 for scale in stereo.scales):
+        for pool in (scale // 4 for scale in (stereo.scales[-1:] if finest_only else stereo.scales)):
             size = (h4 // pool, w4 // pool)
             scales.append(
                 Scale(

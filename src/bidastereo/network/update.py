@@ -149,4 +149,8 @@ class MotionPropagationUpdate(nn.Module):
         hidden = self.gru(rearrange(hidden, "(b t) c h w -> b c t h w", t=frames), x)
         delta = rearrange(self.flow_head(hidden), "b c t h w -> (b t) c h w")
         hidden = rearrange(hidden, "b c t h w -> (b t) c h w")
-        return hidden, 0.25 * self.mask(hidden) if with_mask else None, delta, motion_state
+        return hidden, self.upsampling_mask(hidden) if with_mask else None, delta, motion_state
+
+    def upsampling_mask(self, hidden: Tensor) -> Tensor:
+        """The convex-upsampling weights of a GRU state (its 3x3 neighbourhoods' logits)."""
+        return 0.25 * self.mask(hidden)
