@@ -11,7 +11,9 @@ real frames without ground truth and reports photometric error and flicker befor
 against SGBM's (benchmarks/quality.py's real set, whose pictures go to ``--out``).
 
 Costs: seconds per step (training time only), the process's peak memory (ru_maxrss), the CPU;
-``--cost-only`` measures only those, on the first clip. Run by hand, e.g.::
+``--cost-only`` measures only those, on the first clip. A clip that ``adapt`` refuses (its checks
+before the first step, such as the disagreement guard) is reported as refused, with the message;
+``--set max_disagreement=1`` adapts on it anyway. Run by hand, e.g.::
 
     python benchmarks/adaptation.py --checkpoint bidastereo-fast --unseen-clips 2 --held-out-clips 1 \\
         --steps 50,100,200 --half-clips 1 --real ../shared/real-demo --threads 2 --json benchmarks/results/adaptation-fast.json
@@ -37,6 +39,7 @@ from quality import UNSEEN_PHOTO_TEXTURES, UNSEEN_SEED, picture, real_set, score
 
 from bidastereo import StereoVideoModel  # noqa: E402
 from bidastereo.adaptation import AdaptOptions  # noqa: E402
+from bidastereo.errors import InputError  # noqa: E402
 from bidastereo.machine import describe_machine  # noqa: E402
 from bidastereo.training.raycast import RaycastOptions, generate_scene_clip  # noqa: E402
 from bidastereo.training.synthetic import SceneOptions, generate_clip  # noqa: E402
@@ -128,10 +131,16 @@ def main() -> None:
         before = model.predict(clip.left, clip.right).disparity.numpy()
         entry = {"clip": name, "unadapted": scored(before, clip.disparity), "sgbm": sgbm_scores(clip, everything)}
         print(f"    unadapted: {entry['unadapted']}\n    SGBM dense: {entry['sgbm']}", flush=True)
-        entry["adapted"] = adapt_curve(
-            model, clip.left, clip.right, args.steps, options, scratch / f"all-{index}",
-            lambda adapted: scored(adapted.predict(clip.left, clip.right).disparity.numpy(), clip.disparity),
-        )  # fmt: skip
+        try:
+            entry["adapted"] = adapt_curve(
+                model, clip.left, clip.right, args.steps, options, scratch / f"all-{index}",
+                lambda adapted: scored(adapted.predict(clip.left, clip.right).disparity.numpy(), clip.disparity),
+            )  # fmt: skip
+        except InputError as error:  # the footage checks (the disagreement guard): what a user would be told
+            entry["refused"] = str(error)
+            print(f"    refused: {error}", flush=True)
+            report["clips"].append(entry)
+            continue
         if index < args.half_clips:
             half = args.frames // 2
             entry["unadapted_second_half"] = scored(before[second_half], clip.disparity[second_half])
@@ -155,7 +164,7 @@ def main() -> None:
         report["real"]["training_seconds"] = _training_seconds(scratch / "real")
         picture(maps, args.out / "real.png")
     report["peak_memory_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-    seconds = [row["training_seconds"] / row["steps"] for entry in report["clips"] for row in entry["adapted"][-1:]]
+    seconds = [row["training_seconds"] / row["steps"] for entry in report["clips"] for row in entry.get("adapted", [])[-1:]]
     if "cost" in report:
         seconds = [report["cost"]["training_seconds"] / report["cost"]["steps"]]
     report["seconds_per_step"] = float(np.mean(seconds)) if seconds else None

@@ -1,17 +1,27 @@
 """What live use costs: the ``"online"`` schedule at lookahead 0, 1 and 2 against the offline stream.
 
 On the ray-cast unseen family and the held-out clips of the training generator (the sets of
-``benchmarks/quality.py``, built and scored by its functions), with ``bidastereo-compact`` at its
-recommended ``iters`` (and ``window``, unless ``--windows``), each with ``carry_state`` off and on:
+``benchmarks/quality.py``, built and scored by its functions), with a checkpoint (default
+``bidastereo-compact``) at its recommended ``iters`` (and ``window``, unless ``--windows``), each
+with ``carry_state`` off and on:
 
 * EPE, TEPE (every pixel, ``strict=True``, as quality.py scores them);
 * TEPE at the window boundaries of the method's own schedule (for ``"online"`` every pair of
   frames straddles two windows, so it is its TEPE) and at those of the offline stream schedule
   (the pairs where ``"stream"`` switches windows: what a causal schedule does there);
-* per-frame latency, from the push of a frame to its disparity (median, p95), and frames/s.
+* edge-band EPE (within 2 px of a ground-truth depth edge);
+* the seconds a push takes (median, p95; the pushes that refine a window), and its ratio to the
+  offline stream's seconds per frame (``push_vs_offline``); ``--flops``: GFLOP per push after the
+  first window (per frame for the stream), counted by ``torch.utils.flop_counter`` on one clip;
+* per-frame latency in frames (``schedule.latency``) and in seconds, from the push of a frame to
+  its disparity (median, p95), and frames/s.
   Pairs are pushed back to back, so the latency is compute only: a camera at ``f`` frames/s adds
   ``lookahead / f`` (waiting for the frames past it). For ``"stream"`` a frame is "pushed" when the
   engine reads it from the input.
+
+``--warm-iters 0,2`` measures each online configuration with the whole window refined every push
+(0, the exact schedule) and with warm starts (``warm_iters``; docs/streaming.md); ``--carry off``
+leaves out the ``carry_state`` rows.
 
 Prints a markdown table per set and saves every number with the machine it came from. Run by
 hand on an idle machine, e.g.::
@@ -36,7 +46,10 @@ from bidastereo.machine import describe_machine, format_machine
 from bidastereo.inference.schedule import Schedule, make_schedule, plan
 from bidastereo.training import TEST_SEED
 
-COLUMNS = ["epe", "tepe", "tepe_boundary", "tepe_stream_boundary", "latency_median_ms", "latency_p95_ms", "fps"]
+COLUMNS = [
+    "epe", "edge_epe", "tepe", "tepe_boundary", "tepe_stream_boundary", "gflop_per_push", "push_median_ms", "push_p95_ms",
+    "push_vs_offline", "latency_frames", "latency_median_ms", "latency_p95_ms", "fps",
+]
 
 
 def owner_changes(schedule: Schedule, frames: int) -> np.ndarray:
@@ -47,8 +60,9 @@ def owner_changes(schedule: Schedule, frames: int) -> np.ndarray:
     return owner[:-1] != owner[1:]
 
 
-def run_stream(model: StereoVideoModel, clip, settings: dict) -> tuple[np.ndarray, list[float], float]:
-    """The offline stream schedule: disparities, each frame's read-to-output seconds, and the total."""
+def run_stream(model: StereoVideoModel, clip, settings: dict) -> tuple[np.ndarray, list[float], list[float], float]:
+    """The offline stream schedule: disparities, each frame's read-to-output seconds, the seconds
+    per frame (the total over the frames, as its "push"), and the total."""
     read_at: dict[int, float] = {}
 
     def pairs():
@@ -61,15 +75,18 @@ def run_stream(model: StereoVideoModel, clip, settings: dict) -> tuple[np.ndarra
     for index, disparity in model.stream(pairs(), **settings):
         latencies.append(time.perf_counter() - read_at[index])
         outputs.append(disparity)
-    return torch.stack(outputs).numpy(), latencies, time.perf_counter() - started
+    seconds = time.perf_counter() - started
+    return torch.stack(outputs).numpy(), latencies, [seconds / len(outputs)] * len(outputs), seconds
 
 
-def run_online(model: StereoVideoModel, clip, settings: dict) -> tuple[np.ndarray, list[float], float]:
-    """The push API: disparities, each frame's push-to-disparity seconds, and the total."""
+def run_online(model: StereoVideoModel, clip, settings: dict) -> tuple[np.ndarray, list[float], list[float], float]:
+    """The push API: disparities, each frame's push-to-disparity seconds, each push's seconds
+    (those that refine a window: the first ``latency`` pushes only encode), and the total."""
     live = model.online(**settings)
     pushed_at: dict[int, float] = {}
     outputs: dict[int, torch.Tensor] = {}
     latencies: list[float] = []
+    pushes: list[float] = []
 
     def collect(frames) -> None:
         for index, disparity in frames:
@@ -78,11 +95,34 @@ def run_online(model: StereoVideoModel, clip, settings: dict) -> tuple[np.ndarra
 
     started = time.perf_counter()
     for index, (left, right) in enumerate(zip(clip.left, clip.right)):
-        pushed_at[index] = time.perf_counter()
+        pushed_at[index] = push_started = time.perf_counter()
         collect(live.push(left, right))
+        if index >= live.latency:
+            pushes.append(time.perf_counter() - push_started)
     collect(live.close())
     seconds = time.perf_counter() - started
-    return torch.stack([outputs[index] for index in sorted(outputs)]).numpy(), latencies, seconds
+    return torch.stack([outputs[index] for index in sorted(outputs)]).numpy(), latencies, pushes, seconds
+
+
+def gflop_per_push(model: StereoVideoModel, clip, engine: str, settings: dict) -> float:
+    """GFLOP (``torch.utils.flop_counter``: convolutions and matrix products) per push after the
+    first window (online), or per frame (offline stream), on one clip."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    frames = len(clip.left)
+    if engine == "stream":
+        with FlopCounterMode(display=False) as counter:
+            model.predict(clip.left, clip.right, **settings)
+        return counter.get_total_flops() / frames / 1e9
+    live = model.online(**settings)
+    first = live.latency + 1  # pushes up to the first window's, which runs the whole cascade
+    for index in range(first):
+        live.push(clip.left[index], clip.right[index])
+    with FlopCounterMode(display=False) as counter:
+        for index in range(first, frames):
+            live.push(clip.left[index], clip.right[index])
+    live.close()
+    return counter.get_total_flops() / (frames - first) / 1e9
 
 
 def methods(
@@ -109,29 +149,40 @@ def methods(
     return rows
 
 
-def measure_set(name: str, clips: list, model: StereoVideoModel, configurations: list, stream_window: dict) -> dict:
+def measure_set(
+    name: str, clips: list, model: StereoVideoModel, configurations: list, stream_window: dict, flops: bool
+) -> dict:
     """Every configuration on ``clips``: the table printed and the numbers returned."""
     frames = clips[0].left.shape[0]
     stream_boundary = owner_changes(make_schedule("stream", stream_window["window"], stream_window["overlap"]), frames)
     rows = []
+    offline_frame = None  # the offline stream's seconds per frame (the first configuration)
     for label, engine, settings in configurations:
-        per_clip, latencies, seconds = [], [], 0.0
+        per_clip, latencies, pushes, seconds = [], [], [], 0.0
         if engine == "online":
-            own = owner_changes(make_schedule("online", settings["window"], lookahead=settings["lookahead"]), frames)
+            schedule = make_schedule("online", settings["window"], lookahead=settings["lookahead"])
         else:
-            own = owner_changes(make_schedule("stream", settings["window"], settings["overlap"]), frames)
+            schedule = make_schedule("stream", settings["window"], settings["overlap"])
+        own = owner_changes(schedule, frames)
         for clip in clips:
             run = run_online if engine == "online" else run_stream
-            prediction, clip_latencies, clip_seconds = run(model, clip, settings)
+            prediction, clip_latencies, clip_pushes, clip_seconds = run(model, clip, settings)
             latencies += clip_latencies
+            pushes += clip_pushes
             seconds += clip_seconds
             own_split = temporal_split(prediction, clip.disparity, own)
             stream_split = temporal_split(prediction, clip.disparity, stream_boundary)
             per_clip.append({**scores(prediction, clip.disparity), "tepe_boundary": own_split["tepe_boundary"],
                              "tepe_stream_boundary": stream_split["tepe_boundary"]})  # fmt: skip
         milliseconds = np.array(latencies) * 1000
+        push_ms = np.array(pushes) * 1000
+        if engine == "stream" and offline_frame is None:
+            offline_frame = float(np.median(push_ms))
         rows.append((label, {**mean_scores(per_clip), "latency_median_ms": float(np.median(milliseconds)),
-                             "latency_p95_ms": float(np.percentile(milliseconds, 95)),
+                             "latency_p95_ms": float(np.percentile(milliseconds, 95)), "latency_frames": schedule.latency,
+                             "push_median_ms": float(np.median(push_ms)), "push_p95_ms": float(np.percentile(push_ms, 95)),
+                             "push_vs_offline": float(np.median(push_ms)) / offline_frame if offline_frame else float("nan"),
+                             "gflop_per_push": gflop_per_push(model, clips[0], engine, settings) if flops else float("nan"),
                              "fps": len(latencies) / seconds, "settings": settings}))  # fmt: skip
         print(f"  {name}: {label} done", flush=True)
     print(f"\n{name}: {len(clips)} clips of {frames} frames at {clips[0].left.shape[1]}x{clips[0].left.shape[2]}")
@@ -154,6 +205,7 @@ def main() -> None:
                         help="online warm_iters values (0: the whole window every push), e.g. 0,2,4")
     parser.add_argument("--carry", type=lambda s: [{"off": False, "on": True}[v] for v in s.split(",")],
                         default=[False, True], help="carry_state values: off,on (default both)")
+    parser.add_argument("--flops", action="store_true", help="also count GFLOP per push (one clip; slow)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--json", type=Path, help="write every number here")
     args = parser.parse_args()
@@ -169,10 +221,11 @@ def main() -> None:
               "latency": "push to disparity, pairs pushed back to back (compute only)"}  # fmt: skip
     if args.unseen_clips:
         clips = unseen_clips(args.unseen_clips, args)
-        report["unseen"] = measure_set("unseen (ray-cast)", clips, model, configurations, stream_window)
+        report["unseen"] = measure_set("unseen (ray-cast)", clips, model, configurations, stream_window, args.flops)
     if args.clips:
         clips = layered_clips(TEST_SEED, args.clips, args)
-        report["held_out"] = measure_set("held-out (training generator)", clips, model, configurations, stream_window)
+        report["held_out"] = measure_set("held-out (training generator)", clips, model, configurations, stream_window,
+                                         args.flops)  # fmt: skip
         report["held_out"]["seeds_from"] = TEST_SEED
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

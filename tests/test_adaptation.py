@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from bidastereo import StereoVideoModel
-from bidastereo.adaptation import AdaptOptions, Footage, FootageCrops
+from bidastereo.adaptation import AdaptOptions, Footage, FootageCrops, prepare_footage
 from bidastereo.adaptation.losses import (
     masked_mean,
     photometric_loss,
@@ -135,6 +135,7 @@ def test_disparity_range_is_a_multiple_of_16_within_half_the_width():
         ({"frames": 1}, "frames"),
         ({"precision": "fp8"}, "precision"),
         ({"learning_rate": 0}, "learning_rate"),
+        ({"max_disagreement": -0.1}, "max_disagreement"),
     ],
 )
 def test_bad_options_are_refused_with_their_name(changes: dict, message: str):
@@ -150,6 +151,27 @@ def test_crops_are_the_same_for_the_same_step_and_seed():
     first, again, other = crops.batch(5), crops.batch(5), crops.batch(6)
     assert torch.equal(first.left, again.left) and first.left.shape == (1, 3, 3, 64, 64)
     assert not torch.equal(first.left, other.left) or not torch.equal(first.right, other.right)
+
+
+def test_footage_where_sgbm_and_the_model_disagree_is_refused_unless_the_guard_is_off():
+    """Where SGBM is confident and the starting model differs from it by more than 3 px on most
+    pixels, a photometric matcher is confidently wrong (the repeating patterns where adapting
+    harmed): refused, naming the share, unless max_disagreement allows it."""
+    left, right = shifted_pair(6)
+    pairs = [(as_tensor(left)[0], as_tensor(right)[0])] * 4
+
+    def wrong(left_views: np.ndarray, right_views: np.ndarray) -> torch.Tensor:
+        return torch.full(left_views.shape[:3], 20.0)  # the truth is 6 px everywhere
+
+    def right_answer(left_views: np.ndarray, right_views: np.ndarray) -> torch.Tensor:
+        return torch.full(left_views.shape[:3], 6.0)
+
+    options = AdaptOptions(frames=3, crop=(64, 64))
+    with pytest.raises(InputError, match=r"disagree by more than 3 px on 100% of the pixels where SGBM is confident"):
+        prepare_footage(pairs, wrong, options)
+    allowed = prepare_footage(pairs, wrong, AdaptOptions(frames=3, crop=(64, 64), max_disagreement=1))
+    assert allowed.card["sgbm_disagreement"] == 1.0
+    assert prepare_footage(pairs, right_answer, options).card["sgbm_disagreement"] < 0.05
 
 
 # ----------------------------------------------------------------------------- model.adapt

@@ -42,6 +42,8 @@ DEFAULT_CROP = (256, 320)
 MAX_STEPS = 1_000_000
 #: Entries of the card's losses over time (steps thinned evenly, the last one kept).
 CARD_LOSSES = 100
+#: How far apart (px) SGBM's confident label and the starting model's disparity must be to disagree.
+DISAGREEMENT_PX = 3.0
 
 
 @dataclass(frozen=True)
@@ -63,7 +65,10 @@ class AdaptOptions:
     multiples of 32 (``None``: the checkpoint's training size, else 256x320, cut to the frames);
     ``max_frames``: frames read from the footage; ``min_proxy_share``: the share of pixels with a
     confident proxy label below which the footage is refused as too poor in texture (unless
-    ``proxy`` is 0).
+    ``proxy`` is 0); ``max_disagreement``: the share of SGBM's confident pixels where it and the
+    starting model differ by more than :data:`DISAGREEMENT_PX` above which the footage is refused
+    as ambiguous to a photometric matcher (repeating patterns: adapting harmed there, measured in
+    docs/adaptation.md); 1 turns the guard off.
     """
 
     photometric: float = 1.0
@@ -79,9 +84,10 @@ class AdaptOptions:
     precision: str = "fp32"
     max_frames: int = 300
     min_proxy_share: float = 0.05
+    max_disagreement: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in (*TERMS, "min_proxy_share"):
+        for name in (*TERMS, "min_proxy_share", "max_disagreement"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
                 raise InputError(f"adaptation option {name} must be a finite number >= 0, got {value!r}")
@@ -196,6 +202,14 @@ def prepare_footage(
             f"the frames have too little texture for proxy labels: SGBM is confident on {share:.1%} of the pixels, "
             f"below min_proxy_share {options.min_proxy_share:.0%} (adapt with proxy=0 to rely on the photometric loss alone)"
         )
+    disagreement = float(np.mean(np.abs(proxy - anchor)[confident] > DISAGREEMENT_PX)) if confident.any() else 0.0
+    if disagreement > options.max_disagreement:
+        raise InputError(
+            f"SGBM and the starting model disagree by more than {DISAGREEMENT_PX:.0f} px on {disagreement:.0%} of the "
+            f"pixels where SGBM is confident (max_disagreement {options.max_disagreement:.0%}): the footage looks "
+            "ambiguous to a photometric matcher (repeating patterns), where adapting made the model worse "
+            "(docs/adaptation.md); pass max_disagreement=1 to adapt anyway"
+        )
     if largest > crop[1] / 2:
         raise InputError(
             f"the footage's disparities reach {largest:.0f} px (the starting model's 99th percentile), more than half "
@@ -210,6 +224,7 @@ def prepare_footage(
         "height": height,
         "width": width,
         "proxy_share": round(share, 4),
+        "sgbm_disagreement": round(disagreement, 4),
         "disparity_p99": round(largest, 2),
         "sgbm_disparities": search,
     }

@@ -657,7 +657,7 @@ def adapt(arguments: argparse.Namespace) -> int:
 #: ``AdaptOptions`` fields that ``bidastereo adapt`` sets from options of the same name.
 ADAPT_OPTIONS = (
     "photometric", "proxy", "smoothness", "temporal", "anchor", "learning_rate", "frames", "iters", "seed", "precision",
-    "max_frames",
+    "max_frames", "max_disagreement",
 )
 
 
@@ -684,6 +684,11 @@ def add_adapt_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--seed", type=int, help="crop seed (default 0): the same seed and threads give the same file")
     run.add_argument("--precision", choices=PRECISIONS, help="autocast type (default fp32)")
     run.add_argument("--max-frames", type=positive_integer, help="frames read from the footage (default 300)")
+    run.add_argument(
+        "--max-disagreement", type=non_negative_number, metavar="SHARE",
+        help="refuse footage where SGBM and the starting model differ by more than 3 px on more than this share of "
+        "SGBM's confident pixels (default 0.3; 1: never; docs/adaptation.md)",
+    )
     run.add_argument("--flow", choices=registered_flow_backends(), help="flow backend (default: the checkpoint's)")
     add_rectification_options(run)
     run.add_argument("--device", help="cpu, cuda, cuda:1 (default: CUDA, else CPU; not MPS)")
