@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 
 from bidastereo.errors import InputError
 from bidastereo.inference.schedule import (
+    DEFAULT_LOOKAHEAD,
+    DEFAULT_WARM_ITERS,
     OfficialSchedule,
     OnlineSchedule,
     Schedule,
@@ -20,6 +22,7 @@ from bidastereo.inference.schedule import (
     make_schedule,
     plan,
 )
+from bidastereo.inference.settings import resolve_settings
 
 Step = tuple[Window, range]
 
@@ -344,7 +347,8 @@ def test_online_by_hand() -> None:
         (Window(4, (2, 3, 4, 5)), range(2, 4)),  # the last window takes frame 5 too
     ]
     assert (schedule.name, schedule.window_size, schedule.lookahead, schedule.latency) == ("online", 4, 1, 1)
-    assert make_schedule("online", 20) == OnlineSchedule(20, 0)  # causal by default
+    assert make_schedule("online", 20) == OnlineSchedule(20, DEFAULT_LOOKAHEAD, DEFAULT_WARM_ITERS)  # the settings' defaults
+    assert resolve_settings({}, schedule="online")["lookahead"] == DEFAULT_LOOKAHEAD == 1
     assert make_schedule("online", 20, lookahead=50).latency == 19  # never past the first full window
     assert make_schedule("online", 20, lookahead=50).end(100) == 109  # later frames: at most to the centre
 

@@ -304,6 +304,16 @@ class OfficialSchedule(Schedule):
         return range(first, max(first, stop))
 
 
+#: The ``"online"`` schedule's lookahead when a call gives none: 1, each frame's output from the
+#: next push. Measured (docs/streaming.md), ``bidastereo-compact`` on the unseen family: against
+#: the offline ``"stream"`` schedule, causal (0) costs 12% in EPE and 39% in TEPE, 1 costs 10% and
+#: 4%, 2 costs 4% and gains 7%.
+DEFAULT_LOOKAHEAD = 1
+#: The ``"online"`` schedule's warm start when a call gives none (``0``: every push refines its
+#: window through the whole cascade; docs/streaming.md measures both).
+DEFAULT_WARM_ITERS = 0
+
+
 @dataclass(frozen=True)
 class OnlineSchedule(Schedule):
     """A window ending at every frame, for live use: frame ``t`` is final once ``t + lookahead`` arrived.
@@ -414,8 +424,8 @@ def make_schedule(
     ``"stream"`` needs ``window >= 1`` and ``0 <= overlap < window``; ``overlap=None`` means
     ``max(1, window // 5)`` for ``window > 1``, else 0. ``"official"`` needs an even
     ``window >= 2`` (the authors' ``kernel_size``) and ``overlap=None``. ``"online"`` needs
-    ``window >= 1``, ``overlap=None``, ``lookahead >= 0`` and ``warm_iters >= 0`` (``None``: 0 for
-    both; :attr:`OnlineSchedule.warm_iters`); ``lookahead`` and ``warm_iters`` belong to
+    ``window >= 1``, ``overlap=None``, ``lookahead >= 0`` and ``warm_iters >= 0`` (``None``:
+    :data:`DEFAULT_LOOKAHEAD`, :data:`DEFAULT_WARM_ITERS`; :attr:`OnlineSchedule.warm_iters`); ``lookahead`` and ``warm_iters`` belong to
     ``"online"`` only. Raises :class:`InputError` naming the bad value and what is allowed.
     """
     if name == OnlineSchedule.name:
@@ -425,8 +435,8 @@ def make_schedule(
                 f"overlap={overlap!r}; leave it None"
             )
         return OnlineSchedule(
-            _integer(window, "window"), 0 if lookahead is None else _integer(lookahead, "lookahead"),
-            0 if warm_iters is None else warm_iters,
+            _integer(window, "window"), DEFAULT_LOOKAHEAD if lookahead is None else _integer(lookahead, "lookahead"),
+            DEFAULT_WARM_ITERS if warm_iters is None else warm_iters,
         )
     for setting, value in (("lookahead", lookahead), ("warm_iters", warm_iters)):
         if value is not None and name in _SCHEDULES:

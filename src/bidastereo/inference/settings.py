@@ -10,7 +10,7 @@ import operator
 from collections.abc import Mapping
 
 from ..errors import InputError
-from .schedule import Schedule, make_schedule
+from .schedule import DEFAULT_LOOKAHEAD, DEFAULT_WARM_ITERS, Schedule, make_schedule
 
 #: The values of settings that neither the call nor the checkpoint gives. ``overlap``: None is
 #: ``max(1, window // 5)``. ``carry_state`` is off: independent windows, which is what the released
@@ -19,18 +19,13 @@ DEFAULT_SETTINGS: Mapping[str, object] = {
     "iters": 20, "window": 20, "overlap": None, "carry_state": False, "schedule": "stream",
 }
 
-#: The ``"online"`` schedule's lookahead when a call gives none: 1, each frame's output from the
-#: next push. Measured (docs/streaming.md), ``bidastereo-compact`` on the unseen family: against
-#: the offline ``"stream"`` schedule, causal (0) costs 12% in EPE and 39% in TEPE, 1 costs 10% and
-#: 4%, 2 costs 4% and gains 7%.
-DEFAULT_LOOKAHEAD = 1
+# DEFAULT_LOOKAHEAD and DEFAULT_WARM_ITERS (the "online" schedule's lookahead and warm start when a
+# call gives none) are the schedule's own defaults (bidastereo.inference.schedule), so that
+# make_schedule and these settings have one value each; they are imported here for the callers.
 #: The ``"online"`` schedule's window when a call gives none (a checkpoint's recommended window is
 #: the offline schedules'): 5 frames measured as good as 10 online (EPE and TEPE within 2%) at 1.7x
 #: the frames/s, since every push refines a whole window (docs/streaming.md).
 DEFAULT_ONLINE_WINDOW = 5
-#: The ``"online"`` schedule's warm start when a call gives none (``0``: every push refines its
-#: window through the whole cascade; docs/streaming.md measures both).
-DEFAULT_WARM_ITERS = 0
 
 
 def resolve_settings(
