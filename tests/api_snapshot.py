@@ -56,7 +56,10 @@ INTERNAL_MODULES = {
 #: export the names of their graph and their loop.
 LAYER_FOLDERS = ("apps", "geometry", "inference")
 #: Where the names of a module that is not one level down are documented, besides the moved ones.
-REEXPORTED_MODULES = {"bidastereo.export.graph": "bidastereo.export", "bidastereo.training.loop": "bidastereo.training"}
+REEXPORTED_MODULES = {
+    "bidastereo.export.graph": "bidastereo.export", "bidastereo.training.loop": "bidastereo.training",
+    "bidastereo.training.recipes": "bidastereo.training",
+}
 
 #: Dunder methods that are part of a class's interface.
 PUBLIC_DUNDERS = frozenset({"__call__", "__iter__", "__len__", "__getitem__", "__contains__", "__enter__", "__exit__"})

@@ -14,10 +14,8 @@ import pytest
 import torch
 from model_helpers import random_clip, tiny_config, tiny_model
 
-from bidastereo import StereoVideoModel
 from bidastereo.errors import InputError
-from bidastereo.flow import RAFTFlow
-from bidastereo.network import BiDAStereoNet, RAFT, RefinementState
+from bidastereo.network import BiDAStereoNet, RefinementState
 
 
 def window_inputs(network: BiDAStereoNet, frames: int = 4, seed: int = 0):

@@ -27,7 +27,7 @@ from ..flow import FlowBackend
 from ..network import BiDAStereoNet
 from ..ops import resize_flow
 from ..precision import PRECISIONS
-from ..training.loop import LOG_NAME, Recipe, Trainer, clip_flows, window_predictions
+from ..training import LOG_NAME, Recipe, Trainer, clip_flows, window_predictions
 from .footage import AdaptBatch, Footage, FootageCrops
 from .losses import anchor_loss, masked_mean, photometric_loss, proxy_loss, smoothness_loss, temporal_loss
 from .proxy import disparity_range, proxy_labels

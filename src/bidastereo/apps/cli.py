@@ -57,7 +57,7 @@ from ..metrics import DEFAULT_MAX_FB_ERROR, DEFAULT_RELATIVE_FB_ERROR, aggregate
 from ..model import resolve_device
 from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS
 from ..precision import INFERENCE_PRECISIONS, PRECISIONS
-from ..training.loop import RECIPES
+from ..training.recipes import RECIPES
 from ..weights import convert_checkpoint
 
 logger = logging.getLogger(__name__)
@@ -552,7 +552,7 @@ def train(arguments: argparse.Namespace) -> int:
     """Train (or resume, or fine-tune) in a run folder; optionally export the weights at the end."""
     from dataclasses import asdict
 
-    from ..training.loop import Recipe, Trainer, export_weights
+    from ..training import Recipe, Trainer, export_weights
 
     base = RECIPES[arguments.recipe]
     changes = {name: getattr(arguments, name) for name in RECIPE_OPTIONS if getattr(arguments, name) is not None}

@@ -21,7 +21,11 @@ DEFAULT_SETTINGS: Mapping[str, object] = {
 
 # DEFAULT_LOOKAHEAD and DEFAULT_WARM_ITERS (the "online" schedule's lookahead and warm start when a
 # call gives none) are the schedule's own defaults (bidastereo.inference.schedule), so that
-# make_schedule and these settings have one value each; they are imported here for the callers.
+# make_schedule and these settings have one value each; this module exports them too.
+__all__ = [
+    "DEFAULT_LOOKAHEAD", "DEFAULT_ONLINE_WINDOW", "DEFAULT_SETTINGS", "DEFAULT_WARM_ITERS", "check_settings",
+    "resolve_settings",
+]
 #: The ``"online"`` schedule's window when a call gives none (a checkpoint's recommended window is
 #: the offline schedules'): 5 frames measured as good as 10 online (EPE and TEPE within 2%) at 1.7x
 #: the frames/s, since every push refines a whole window (docs/streaming.md).

@@ -1,14 +1,12 @@
-"""Training and fine-tuning of the stereo network: the loop and its recipes (:mod:`.loop`, whose names
-this package exports: see there), the two generators of clips with exact ground truth (:mod:`.synthetic`, :mod:`.raycast`),
+"""Training and fine-tuning of the stereo network: the recipes (:mod:`.recipes`) and the loop that
+runs them (:mod:`.loop`; the package exports both modules' names), the two generators of clips with exact ground truth (:mod:`.synthetic`, :mod:`.raycast`),
 photograph textures (:mod:`.photos`), augmentation and evaluation.
 
 It may import the network, the flow backends, ``io``, ``metrics``, ``precision``, ``weights`` and
 ``machine``; never the model or the applications (``adaptation`` and ``apps`` build on it).
 """
 
-from .loop import (
-    BEST_NAME,
-    CHECKPOINT_NAME,
+from .recipes import (
     COMPACT_GENERAL_RECIPE,
     COMPACT_GENERAL_STREAM_2_RECIPE,
     COMPACT_GENERAL_STREAM_3_RECIPE,
@@ -23,21 +21,26 @@ from .loop import (
     FAST_6_ABLATION_REFINEMENT_RECIPE,
     FAST_6_ABLATION_TEXTURES_RECIPE,
     FAST_6_RECIPE,
+    FAST_7_RECIPE,
     FAST_RECIPE,
-    HELD_OUT_SEEDS,
-    LOG_NAME,
     PHOTO_AUGMENT,
     PHOTO_SCENE,
     RECIPES,
+    Recipe,
+    SCHEDULES,
+)
+from .loop import (
+    BEST_NAME,
+    CHECKPOINT_NAME,
+    HELD_OUT_SEEDS,
+    LOG_NAME,
     RECIPE_NAME,
     REFINEMENT_PREFIX,
-    SCHEDULES,
     TEST_SEED,
     VALIDATION_SEED,
     Batch,
     FolderClips,
     Objective,
-    Recipe,
     SyntheticClips,
     Trainer,
     TrainingState,
@@ -69,6 +72,7 @@ __all__ = [
     "FAST_6_ABLATION_REFINEMENT_RECIPE",
     "FAST_6_ABLATION_TEXTURES_RECIPE",
     "FAST_6_RECIPE",
+    "FAST_7_RECIPE",
     "FAST_RECIPE",
     "FolderClips",
     "HELD_OUT_SEEDS",
