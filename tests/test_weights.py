@@ -540,3 +540,23 @@ def test_a_safetensors_file_is_recognised_whatever_its_name(tmp_path: Path) -> N
     path = tmp_path / "x.pth"
     save_file({"a": torch.arange(3.0)}, str(path))
     assert torch.equal(read_checkpoint(path)["a"], torch.arange(3.0))
+
+
+def test_network_sha256_names_what_a_network_computes():
+    """The same weights and config give the same digest (a copy too); any weight or the config changes it."""
+    import copy
+
+    from model_helpers import tiny_model
+
+    from bidastereo.weights import network_sha256
+
+    network = tiny_model().network
+    digest = network_sha256(network)
+    assert len(digest) == 64 and digest == network_sha256(copy.deepcopy(network))
+    changed = copy.deepcopy(network)
+    with torch.no_grad():
+        next(changed.parameters()).view(-1)[0] += 1e-3
+    assert network_sha256(changed) != digest
+    other_config = copy.deepcopy(network)
+    other_config.config = other_config.config.with_refinement()  # the same weights, another function
+    assert network_sha256(other_config) != digest

@@ -20,6 +20,7 @@ files of the ``bidastereo-trained`` format: the stereo network only (same key la
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import pickle
@@ -66,6 +67,21 @@ class TrainedMetadata:
     flow: str  # the flow backend it was trained with
     recommended: dict[str, object]  # inference settings, keys among RECOMMENDED_KEYS
     metadata: dict[str, object]  # free-form: recipe, steps, data, measured quality
+
+
+def network_sha256(network: nn.Module) -> str:
+    """SHA-256 of what a network computes: its config (``network.config.to_dict()``, where it has
+    one) and every weight's name, shape, dtype and bytes, in name order. It names a base model in an
+    adaptation's card and an exported graph in the ONNX cache."""
+    digest = hashlib.sha256()
+    config = getattr(network, "config", None)
+    if config is not None:
+        digest.update(json.dumps(config.to_dict(), sort_keys=True).encode())
+    for name, value in sorted(network.state_dict().items()):
+        tensor = value.detach().to("cpu").contiguous()
+        digest.update(f"{name}:{tuple(tensor.shape)}:{tensor.dtype}".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Tensor]:

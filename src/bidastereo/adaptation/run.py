@@ -10,7 +10,6 @@ then steps only say where to stop, so a run resumes to more of them).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import tempfile
@@ -27,6 +26,7 @@ from ..flow import FlowBackend
 from ..network import BiDAStereoNet
 from ..ops import resize_flow
 from ..precision import PRECISIONS
+from ..weights import network_sha256
 from ..training import LOG_NAME, Recipe, Trainer, clip_flows, window_predictions
 from .footage import AdaptBatch, Footage, FootageCrops
 from .losses import anchor_loss, masked_mean, photometric_loss, proxy_loss, smoothness_loss, temporal_loss
@@ -241,16 +241,6 @@ class Adaptation:
     seconds: float
 
 
-def network_fingerprint(network: BiDAStereoNet) -> str:
-    """SHA-256 of a network's weights (names, shapes, dtypes and bytes), naming the base model."""
-    digest = hashlib.sha256()
-    for name, value in sorted(network.state_dict().items()):
-        tensor = value.detach().to("cpu").contiguous()
-        digest.update(f"{name}:{tuple(tensor.shape)}:{tensor.dtype}".encode())
-        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()
-
-
 def adapt_network(
     network: BiDAStereoNet,
     backend: FlowBackend,
@@ -272,7 +262,7 @@ def adapt_network(
     the first limit reached ends it.
     """
     crops = footage.crops
-    fingerprint = network_fingerprint(network)
+    fingerprint = network_sha256(network)
     resolved = replace(options, crop=crops.crop, iters=iters)
     recipe = Recipe(
         config="the network given (adaptation)",

@@ -16,7 +16,6 @@ the same weights. Its axes are dynamic, so one graph serves every window length 
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import threading
 from pathlib import Path
@@ -27,6 +26,7 @@ from .._version import __version__
 from ..errors import InputError
 from ..hub import cache_dir
 from ..network import BiDAStereoNet
+from ..weights import network_sha256
 from .graph import OnnxWindow, export_network, require_onnx
 
 __all__ = ["ENGINES", "OnnxRuntimeEngine", "make_engine"]
@@ -62,11 +62,7 @@ class OnnxRuntimeEngine:
     def key(self, iters: int) -> str:
         """The cache key of the graph for ``iters``: what the graph computes, and who exported it."""
         if self._weights_hash is None:
-            digest = hashlib.sha256(json.dumps(self.network.config.to_dict(), sort_keys=True).encode())
-            for name, tensor in sorted(self.network.state_dict().items()):
-                digest.update(name.encode())
-                digest.update(tensor.detach().to("cpu").contiguous().view(torch.uint8).numpy().tobytes())
-            self._weights_hash = digest.hexdigest()
+            self._weights_hash = network_sha256(self.network)
         versions = hashlib.sha256(f"{__version__} {torch.__version__} opset {_OPSET}".encode()).hexdigest()
         return f"{self._weights_hash[:24]}-iters{iters}-{versions[:8]}"
 
