@@ -62,8 +62,8 @@ def test_a_rotated_pair_is_stopped_saying_what_was_measured(degrees: tuple[float
     assert measured.conclusive and measured.median_dy > MAX_MEDIAN_DY
     with pytest.raises(InputError, match=r"does not look rectified.*median vertical offset.* is \d+\.\d px") as error:
         check_rectification(pairs)
-    assert "--calibration" in str(error.value) and "--rectify auto" in str(error.value)
-    assert "--no-rectification-check" in str(error.value)
+    assert "calibration=" in str(error.value) and "--" not in str(error.value)  # the library's words
+    assert error.value.cli_hint == "--calibration FILE, --rectify auto, or --no-rectification-check"
 
 
 def test_a_swapped_pair_is_stopped(demo: Path):
@@ -71,8 +71,9 @@ def test_a_swapped_pair_is_stopped(demo: Path):
         [(right, left) for left, right in synthetic_pairs(1)],
         [(right, left) for left, right in open_stereo(demo / "left", demo / "right")],
     ):
-        with pytest.raises(InputError, match=r"looks swapped: \d+% of \d+ matched features.*swap LEFT and RIGHT"):
+        with pytest.raises(InputError, match=r"looks swapped: \d+% of \d+ matched features.*Pass the left view first") as error:
             check_rectification(pairs)
+        assert error.value.cli_hint == "swap LEFT and RIGHT, or --no-rectification-check"
 
 
 def test_the_rendered_rig_is_stopped_until_rectified():

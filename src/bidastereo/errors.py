@@ -8,7 +8,15 @@ from __future__ import annotations
 
 
 class BiDAStereoError(Exception):
-    """Base class of every error raised by bidastereo."""
+    """Base class of every error raised by bidastereo.
+
+    ``cli_hint``: what to do on the command line, where that differs from the library's words
+    (its options); the library's message names the call's own arguments, and the CLI adds the hint.
+    """
+
+    def __init__(self, *args: object, cli_hint: str | None = None) -> None:
+        super().__init__(*args)
+        self.cli_hint = cli_hint
 
 
 class InputError(BiDAStereoError, ValueError):

@@ -1034,5 +1034,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except (BiDAStereoError, OSError) as error:
         message = re.sub(r"\s*\n\s*", " ", str(error).strip()) or type(error).__name__
-        print(f"bidastereo: error: {message}", file=sys.stderr)
+        hint = getattr(error, "cli_hint", None)
+        print(f"bidastereo: error: {message}" + (f" (on the command line: {hint})" if hint else ""), file=sys.stderr)
         return 2

@@ -176,15 +176,17 @@ def check_rectification(pairs: Iterable[StereoPair], frames: int = 3) -> Rectifi
         raise InputError(
             f"the stereo input does not look rectified: the median vertical offset between {measured.matches} "
             f"matched features of the left and right views is {measured.median_dy:.1f} px (a rectified pair has "
-            f"at most {MAX_MEDIAN_DY:g} px). Pass the rig's calibration to rectify it (--calibration FILE; "
-            "open_stereo(..., calibration=...)), or --rectify auto to estimate a rectification from the frames "
-            "(relative depth only), or --no-rectification-check if the pair is rectified"
+            f"at most {MAX_MEDIAN_DY:g} px). Rectify it with the rig's calibration (open_stereo(..., "
+            "calibration=...)) or with a rectification estimated from the frames (relative depth only), or skip "
+            "this check if the pair is rectified",
+            cli_hint="--calibration FILE, --rectify auto, or --no-rectification-check",
         )
     if measured.swapped:
         raise InputError(
             f"the stereo input looks swapped: {measured.negative_share:.0%} of {measured.matches} matched features "
             "have a negative disparity (the point lies further right in the right view than in the left one). "
-            "Pass the left view first (swap LEFT and RIGHT), or --no-rectification-check to predict anyway"
+            "Pass the left view first, or skip this check to predict anyway",
+            cli_hint="swap LEFT and RIGHT, or --no-rectification-check",
         )
     logger.info("rectification check passed: %s", measured.summary())
     return measured

@@ -53,7 +53,7 @@ def check_output_path(path: Path, *, overwrite: bool) -> None:
     if path.is_dir():
         raise InputError(f"cannot write '{path}': it is a folder")
     if path.exists() and not overwrite:
-        raise OutputExistsError(f"'{path}' exists already; pass overwrite=True (--overwrite on the command line) to replace it")
+        raise OutputExistsError(f"'{path}' exists already; pass overwrite=True to replace it", cli_hint="--overwrite")
 
 
 class AtomicFile:

@@ -296,7 +296,10 @@ def stereo_inputs(left: Path, right: Path | None) -> dict[str | None, tuple[Path
     if not left_names:
         raise InputError(f"frames folder '{left}' holds no images, nor subfolders of them")
     if right is None or not right.is_dir():
-        raise InputError(f"'{left}' holds sequence subfolders: pass --right, a folder with the same subfolders")
+        raise InputError(
+            f"'{left}' holds sequence subfolders: pass the right views' folder too, with the same subfolders",
+            cli_hint="--right FOLDER",
+        )
     check_names_match(left_names, image_subfolders(right), f"left frames '{left}'", f"right frames '{right}'")
     return {name: (left / name, right / name) for name in left_names}
 
