@@ -447,7 +447,7 @@ class _PredictionWorker:
 def _extra_settings(job: PredictionJob, segment_frames: int | None) -> dict[str, object]:
     """What ``predict.json`` records beyond ``predict``'s settings: segments of a carrying run
     restart the carried motion state, which changes the values."""
-    from .jobs import checkpoint_metadata, checked_checkpoint, network_settings
+    from .preparation import checkpoint_metadata, checked_checkpoint, network_settings
 
     if not segment_frames:
         return {}
@@ -512,7 +512,7 @@ def run_jobs(
     """Run every job on a Ray cluster (``cluster``: where and how; default :class:`ClusterOptions`());
     one result per job, in order. The jobs' own fields are checked first, once, before any
     cluster starts; a job whose input or folder is bad fails alone, in its result."""
-    from .jobs import check_job
+    from .preparation import check_job
 
     cluster = cluster or ClusterOptions()
     if not jobs:

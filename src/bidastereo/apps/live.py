@@ -28,14 +28,9 @@ from ..io.cameras import CapturedPair, LiveStereo, camera_source
 from ..io.images import FrameSize, check_frame_size, resize_frame
 from ..model import StereoVideoModel, resolve_device
 from ..precision import check_precision, resolve_precision
-from .jobs import (
-    NetworkSettings,
-    check_outputs,
-    checked_checkpoint,
-    checkpoint_metadata,
-    network_settings,
-    to_input_size,
-)
+from .job_spec import NetworkSettings
+from .jobs import to_input_size
+from .preparation import check_outputs, checked_checkpoint, checkpoint_metadata, network_settings
 from .outputs import OutputOptions, PredictionWriter
 
 __all__ = ["CapturedPair", "LiveJob", "LiveReport", "LiveStereo", "camera_source", "run_live"]
