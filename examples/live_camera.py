@@ -4,7 +4,8 @@ Run ``python examples/live_camera.py [DEVICE]``: with a camera index (a side-by-
 camera, left | right in each frame) it reads that device; without one it writes a synthetic
 side-by-side video and reads it as a camera would deliver it, frame by frame. ``lookahead=1``:
 each frame's disparity comes back from the push of the frame after it, so its window has one
-frame past it to align with (docs/streaming.md).
+frame past it to align with; ``warm_iters=2``: a push continues the frames of the previous one
+instead of refining its whole window again (docs/streaming.md).
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ def synthetic_camera(folder: Path, frames: int = 12) -> str:
 
 def main(device: int | str) -> None:
     model = StereoVideoModel.from_pretrained("bidastereo-compact", device="cpu")
-    live = model.online(lookahead=1)  # window and iterations: the checkpoint's (10 and 6 for this one)
+    # Window 5 (the online default), the checkpoint's iterations; warm_iters=2: each push continues
+    # the frames it shares with the previous one (about an offline frame's cost; docs/streaming.md).
+    live = model.online(lookahead=1, warm_iters=2)
     camera = cv2.VideoCapture(device)
     pushed_at: dict[int, float] = {}
     try:
