@@ -83,12 +83,13 @@ def test_the_engine_keeps_one_window_of_frames():
 
 
 @pytest.mark.slow
-def test_peak_memory_stays_flat_over_500_pushed_frames():
+@pytest.mark.parametrize("mode", ["online", "online-warm"])  # whole windows, and warm starts (warm_iters=2)
+def test_peak_memory_stays_flat_over_500_pushed_frames(mode):
     """500 pairs pushed against 50, same size and window, each in a fresh process."""
     probe = Path(__file__).with_name("memory_probe.py")
 
     def peak(frames: int) -> int:
-        command = [sys.executable, str(probe), str(frames), "online"]
+        command = [sys.executable, str(probe), str(frames), mode]
         result = subprocess.run(command, capture_output=True, text=True, check=True)
         return int(result.stdout.split()[-1])
 

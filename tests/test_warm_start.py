@@ -6,9 +6,6 @@ against the cascade they reuse, then the online engine that runs them push by pu
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -177,16 +174,3 @@ def test_a_bad_frame_is_refused_and_the_warm_stream_goes_on():
 def test_bad_warm_settings_are_refused_before_any_work(call, message):
     with pytest.raises(InputError, match=message):
         call(tiny_model())
-
-
-@pytest.mark.slow
-def test_peak_memory_of_warm_pushes_stays_flat_over_500_frames():
-    probe = Path(__file__).with_name("memory_probe.py")
-
-    def peak(frames: int) -> int:
-        command = [sys.executable, str(probe), str(frames), "online-warm"]
-        result = subprocess.run(command, capture_output=True, text=True, check=True)
-        return int(result.stdout.split()[-1])
-
-    short, long = peak(50), peak(500)
-    assert long <= 1.05 * short, f"peak RSS {long} KiB over 500 pushed frames vs {short} KiB over 50"
