@@ -53,7 +53,7 @@ class CascadeOutput:
     disparity_flow: Tensor  # [bT, 1, H, W] signed x flow of the last iteration, refined if configured (disparity = -x)
     predictions: tuple[Tensor, ...]  # every iteration's [bT, 1, H, W] (then the refined one), only if asked for
     motion_state_1_16: Tensor  # [bT, 48, h16, w16] motion state at the end of the coarsest (1/16) stage
-    finest: RefinementState  # where the finest scale's iterations ended, before upsampling
+    finest: RefinementState | None = None  # where the finest scale's iterations ended, before upsampling
 
 
 @dataclass(frozen=True)
