@@ -144,6 +144,7 @@ def test_predict_and_stream_run_the_warm_push_engine_and_report_it():
     assert exact.settings["warm_iters"] == 0 and not torch.equal(exact.disparity, by_push)
 
 
+@pytest.mark.outside_annotations  # a frame of another size: the run-time annotation check would stop it first
 def test_a_bad_frame_is_refused_and_the_warm_stream_goes_on():
     model = tiny_model()
     left, right = random_clip(5)

@@ -122,7 +122,7 @@ class OnlineStream:
         self._runner, self._last = None, None
         return frames
 
-    def _take(self, window: Window, output: Tensor, stop: int) -> list[tuple[int, Disparity]]:
+    def _take(self, window: Window, output: Tensor | None, stop: int) -> list[tuple[int, Disparity]]:
         """The outputs of frames ``_next_emitted`` to ``stop - 1``, each in memory of its own."""
         frames = [(frame, owned(output[frame - window.start])) for frame in range(self._next_emitted, stop)]
         self._next_emitted = stop
