@@ -9,7 +9,7 @@ window is independent, as in the authors' procedure.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -126,11 +126,14 @@ class WindowRunner:
     def outputs(self, frames: list[int]) -> Tensor:
         """The disparities ``[len(frames), H, W]`` of frames from where their last run left them (warm starts)."""
         with arithmetic(self.options.precision, self.device, allow_tf32=self.options.allow_tf32):
-            images = None
-            if self.network.refinement is not None:
-                images = tuple(torch.stack([self.images[f][side] for f in frames]).to(self.device) for side in (0, 1))
-            flow = self.network.upsample(RefinementState.cat([self.refined[f] for f in frames]), images)
+            flow = self.network.upsample(RefinementState.cat([self.refined[f] for f in frames]), self._refinement_images(frames))
         return self.padding.crop(flow[:, 0].abs()).to("cpu", torch.float32)
+
+    def _refinement_images(self, frames: Sequence[int]) -> tuple[Tensor, Tensor] | None:
+        """The padded left and right frames ``[n, 3, H, W]`` the edge refinement sees; ``None`` without one."""
+        if self.network.refinement is None:
+            return None
+        return tuple(torch.stack([self.images[f][side] for f in frames]).to(self.device) for side in (0, 1))
 
     def _run(self, window: Window, *, refine: bool, keep_refined: bool = False) -> Tensor | None:
         frames = window.frames
@@ -155,9 +158,7 @@ class WindowRunner:
                 if carried:
                     fresh = self.network.initial_motion_state(1, *self._state_size(left.shape[-2:]))
                     initial_state = torch.cat([carried.get(f, fresh) for f in frames])
-                images = None
-                if self.network.refinement is not None:
-                    images = tuple(torch.stack([self.images[f][side] for f in frames]).to(self.device) for side in (0, 1))
+                images = self._refinement_images(frames)
                 output = self.network.refine(
                     left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state,
                     images=images,
