@@ -245,6 +245,17 @@ FAST_6_ABLATION_REFINEMENT_RECIPE = replace(
 FAST_7_RECIPE = replace(
     FAST_6_RECIPE, steps=1200, learning_rate=1e-4, seed=970_000, init="weights/fast-6-step900.safetensors",
 )
+#: The compact model's fine-tune of issue 33: the shipped ``bidastereo-compact`` (stream stretch 1,
+#: ``weights/compact-general-stream-step250.safetensors``) with the edge refinement added (it starts
+#: as the identity) on its own crops and disparities with the photographic data, stream-trained with
+#: the edge and temporal losses the fast model has, fresh clips (seeds from 980,000), in bf16.
+#: ``bidastereo train runs/compact-photo --recipe compact-photo`` (docs/training.md).
+COMPACT_PHOTO_RECIPE = replace(
+    COMPACT_GENERAL_STREAM_RECIPE, config="compact+refinement", steps=1200, seed=980_000, precision="bf16",
+    init="weights/compact-general-stream-step250.safetensors", edge_weight=1.0, temporal_weight=1.0,
+    scene={**COMPACT_GENERAL_STREAM_3_RECIPE.scene, "photo_textures": 0.35, "shading": 0.5}, augment=PHOTO_AUGMENT,
+    validate_every=200,
+)
 #: The named recipes of ``bidastereo train --recipe``.
 RECIPES = {
     "compact": COMPACT_RECIPE, "compact-stream": COMPACT_STREAM_RECIPE, "compact-general": COMPACT_GENERAL_RECIPE,
@@ -254,5 +265,6 @@ RECIPES = {
     "fast-2": FAST_2_RECIPE, "fast-3": FAST_3_RECIPE, "fast-4": FAST_4_RECIPE,
     "fast-5": FAST_5_RECIPE, "fast-6": FAST_6_RECIPE, "fast-6-ablation-both": FAST_6_ABLATION_BOTH_RECIPE,
     "fast-6-ablation-textures": FAST_6_ABLATION_TEXTURES_RECIPE,
-    "fast-6-ablation-refinement": FAST_6_ABLATION_REFINEMENT_RECIPE, "fast-7": FAST_7_RECIPE, "default": Recipe(),
+    "fast-6-ablation-refinement": FAST_6_ABLATION_REFINEMENT_RECIPE, "fast-7": FAST_7_RECIPE,
+    "compact-photo": COMPACT_PHOTO_RECIPE, "default": Recipe(),
 }
