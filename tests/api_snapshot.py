@@ -41,6 +41,8 @@ REGENERATE = "python tests/api_snapshot.py --write"
 
 #: Modules one level down that are not public, and why.
 INTERNAL_MODULES = {
+    "arrays": "the checks of arrays handed in, public as bidastereo.io's writers take them",
+    "atomic": "atomic writes for every layer, public as bidastereo.io.AtomicFile and remove_stale_temporaries",
     "__main__": "runs the command line",
     "cli": "the command line's interface is its options (docs/cli.md), not its Python functions",
     "evaluation": "the command line's evaluate",
@@ -57,6 +59,7 @@ INTERNAL_MODULES = {
 LAYER_FOLDERS = ("apps", "geometry", "inference")
 #: Where the names of a module that is not one level down are documented, besides the moved ones.
 REEXPORTED_MODULES = {
+    "bidastereo.atomic": "bidastereo.io", "bidastereo.arrays": "bidastereo.io",
     "bidastereo.export.graph": "bidastereo.export", "bidastereo.training.loop": "bidastereo.training",
     "bidastereo.training.recipes": "bidastereo.training", "bidastereo.apps.job_spec": "bidastereo.jobs",
     "bidastereo.apps.preparation": "bidastereo.jobs", "bidastereo.apps.segments": "bidastereo.jobs",

@@ -19,7 +19,7 @@ PACKAGE = Path(bidastereo.__file__).parent
 def test_every_new_path_imports_and_no_old_one_is_left_as_a_file():
     for old, new in bidastereo._MOVED_MODULES.items():
         assert importlib.import_module(new).__name__ == new
-        assert not (PACKAGE / f"{old.removeprefix('bidastereo.')}.py").exists(), old
+        assert not (PACKAGE / f"{old.removeprefix('bidastereo.').replace('.', '/')}.py").exists(), old
 
 
 def test_an_old_path_is_the_new_module_and_warns_at_the_importing_line():

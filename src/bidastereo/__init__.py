@@ -66,6 +66,12 @@ _MOVED_MODULES = {
     "bidastereo.synthetic": "bidastereo.training.synthetic",
 }
 _moved_modules(_MOVED_MODULES, since="0.3", removed_in="0.4")
+#: Two internal modules that left ``io`` for the package's root in 0.3, since every layer writes
+#: files atomically and checks arrays, ``geometry`` included, on which ``io``'s readers build: their
+#: names stay public where they were, in ``bidastereo.io``; the old module paths work until 0.4.
+_moved_modules(
+    {"bidastereo.io.arrays": "bidastereo.arrays", "bidastereo.io.atomic": "bidastereo.atomic"}, since="0.3", removed_in="0.4"
+)
 
 __all__ = [
     "PRETRAINED",

@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING
 from tqdm import tqdm
 
 from .errors import CheckpointError, DownloadError
-from .io.atomic import write_bytes_atomically
+from .atomic import write_bytes_atomically
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable

@@ -38,7 +38,7 @@ from torch import Tensor, nn
 
 from .config import BiDAStereoConfig
 from .errors import CheckpointError, InputError
-from .io.atomic import check_output_path, write_bytes_atomically
+from .atomic import check_output_path, write_bytes_atomically
 from .inference.settings import DEFAULT_SETTINGS, check_settings
 
 if TYPE_CHECKING:

@@ -32,7 +32,7 @@ from bidastereo.io import (
     write_png16_disparity,
     write_rgb_png,
 )
-from bidastereo.io.arrays import as_disparity_map, as_numpy, as_real_array, as_rgb_image
+from bidastereo.arrays import as_disparity_map, as_numpy, as_real_array, as_rgb_image
 
 SIDES = st.integers(1, 9)
 DTYPES = st.sampled_from([np.uint8, np.float32, np.float64])

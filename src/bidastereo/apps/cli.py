@@ -49,7 +49,7 @@ from ..training.evaluation import (
 from ..flow import registered_flow_backends
 from ..hub import list_pretrained
 from ..io import AtomicFile
-from ..io.atomic import check_output_path
+from ..atomic import check_output_path
 from ..io.ground_truth import DisparityFormat
 from ..io.images import FrameSize
 from .jobs import NetworkSettings, OutputOptions, PredictionJob, prepare_prediction, run_prediction

@@ -15,7 +15,7 @@ from pathlib import Path
 from torch import Tensor
 
 from ..io import remove_stale_temporaries
-from ..io.atomic import write_bytes_atomically
+from ..atomic import write_bytes_atomically
 from .segments import STREAM_WARMUP_WINDOWS
 
 __all__ = ["KEPT_MOTION_STATES", "MOTION_STATE_FOLDER", "MotionStateStore"]

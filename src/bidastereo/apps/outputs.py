@@ -45,7 +45,7 @@ from ..io import (
     write_png16_disparity,
     write_rgb_png,
 )
-from ..io.atomic import remove_stale_temporaries
+from ..atomic import remove_stale_temporaries
 from ..io.pointcloud import write_point_cloud
 from ..geometry.rectification import Rectification
 

@@ -21,7 +21,7 @@ from .._version import __version__
 from ..config import BiDAStereoConfig
 from ..errors import CheckpointError, InputError, ReadError, ShapeError
 from ..inference.settings import check_settings, resolve_settings
-from ..io.atomic import check_output_path, write_bytes_atomically
+from ..atomic import check_output_path, write_bytes_atomically
 from ..network import BiDAStereoNet
 from ..ops import Padding
 

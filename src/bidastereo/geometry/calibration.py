@@ -28,7 +28,6 @@ library does not rectify.
 from __future__ import annotations
 
 import math
-import os
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
@@ -38,10 +37,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from ..atomic import AtomicFile, PathLike
 from ..errors import InputError, ReadError
-
-#: ``str`` or any :class:`os.PathLike` naming a file (as :mod:`bidastereo.io` takes them).
-PathLike = str | os.PathLike[str]
 
 __all__ = [
     "CameraModel",
@@ -456,7 +453,6 @@ def read_middlebury_calibration(path: PathLike) -> StereoCalibration:
 def write_calibration(path: PathLike, calibration: StereoCalibration, *, overwrite: bool = False) -> Path:
     """Write ``calibration`` as an OpenCV FileStorage file (``.yml``/``.yaml``, ``.xml`` or ``.json``,
     from the suffix), with the names :func:`read_opencv_calibration` reads; atomically."""
-    from ..io.atomic import AtomicFile  # bidastereo.io reads calibrations: imported here, not at the top
 
     path = Path(path)
     if path.suffix.lower() not in (".yml", ".yaml", ".xml", ".json"):

@@ -29,10 +29,10 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from .calibration import StereoCalibration
+from ..arrays import ArrayLike, as_disparity_map, as_rgb_image
 from ..errors import InputError, ShapeError
-from ..io.arrays import ArrayLike, as_disparity_map, as_rgb_image
-from ..io.pointcloud import PointCloud
+from .calibration import StereoCalibration
+from .point_cloud import PointCloud
 from .rectification_check import gather_matches
 
 __all__ = [

@@ -4,11 +4,15 @@ Conventions shared by the whole subpackage (see ``docs/io.md``):
 
 * images are RGB ``uint8`` ``[H, W, 3]`` numpy arrays; the BGR order of OpenCV never leaks out;
 * disparity maps are float32 ``[H, W]`` in pixels; writers also accept torch tensors;
-* every writer is atomic (temporary file + rename) and refuses to replace an existing file
-  unless ``overwrite=True``.
+* every writer is atomic (temporary file + rename, :mod:`bidastereo.atomic`) and refuses to
+  replace an existing file unless ``overwrite=True``.
+
+It may import the package's root utilities (``atomic``, ``arrays``, ``errors``) and ``geometry``
+(a calibrated reader rectifies with it); never the network, the inference engine, training or the
+applications.
 """
 
-from .atomic import AtomicFile, remove_stale_temporaries
+from ..atomic import AtomicFile, remove_stale_temporaries
 from .colour import DisparityColorizer, colorize_disparity
 from .depth import disparity_to_depth
 from .frames import (

@@ -12,8 +12,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..arrays import ArrayLike, as_disparity_map, as_real_array
 from ..errors import InputError, ShapeError
-from .arrays import ArrayLike, as_disparity_map, as_real_array
 from .images import bgr_to_rgb
 
 

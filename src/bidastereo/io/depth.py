@@ -13,8 +13,8 @@ import math
 import numpy as np
 import torch
 
+from ..arrays import ArrayLike, as_real_array
 from ..errors import InputError
-from .arrays import ArrayLike, as_real_array
 
 
 def _check_positive(value: float, name: str) -> None:

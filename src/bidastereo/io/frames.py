@@ -22,10 +22,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..geometry.calibration import StereoCalibration, read_calibration
+from ..atomic import PathLike
 from ..errors import InputError, ReadError, ShapeError
+from ..geometry.calibration import StereoCalibration, read_calibration
 from ..geometry.rectification import Rectification, RectifiedGeometry
-from .atomic import PathLike
 from .images import FrameSize, bgr_to_rgb, check_frame_size, read_rgb_image, resize_frame
 
 #: File extensions (compared in lower case) that :class:`StereoFrameFolders` reads.

@@ -15,8 +15,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from ..atomic import PathLike
 from ..errors import InputError, ReadError
-from .atomic import PathLike
 from .images import bgr_to_rgb, decode_image_file
 from .npy import read_npy_disparity
 from .pfm import read_pfm

@@ -16,9 +16,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..arrays import ArrayLike, as_rgb_image
+from ..atomic import AtomicFile, PathLike
 from ..errors import InputError, ReadError
-from .arrays import ArrayLike, as_rgb_image
-from .atomic import AtomicFile, PathLike
 
 #: An output frame size, ``(height, width)`` in pixels.
 FrameSize = tuple[int, int]

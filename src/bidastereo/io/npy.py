@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..arrays import ArrayLike, as_disparity_map
+from ..atomic import AtomicFile, PathLike
 from ..errors import ReadError
-from .arrays import ArrayLike, as_disparity_map
-from .atomic import AtomicFile, PathLike
 
 
 def write_npy_disparity(path: PathLike, disparity: ArrayLike, *, overwrite: bool = False) -> Path:

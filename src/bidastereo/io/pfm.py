@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..arrays import ArrayLike, as_real_array
+from ..atomic import AtomicFile, PathLike
 from ..errors import ReadError, ShapeError
-from .arrays import ArrayLike, as_real_array
-from .atomic import AtomicFile, PathLike
 
 _HEADER = re.compile(rb"\A(P[Ff])\s+(\d+)\s+(\d+)\s+([-+]?[0-9.]+(?:[eE][-+]?\d+)?)\s")
 

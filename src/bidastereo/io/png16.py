@@ -13,9 +13,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..arrays import ArrayLike, as_disparity_map
+from ..atomic import AtomicFile, PathLike
 from ..errors import InputError, ReadError
-from .arrays import ArrayLike, as_disparity_map
-from .atomic import AtomicFile, PathLike
 from .images import decode_image_file, encode_png
 
 #: The scale between disparity in pixels and the stored integer.

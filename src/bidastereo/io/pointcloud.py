@@ -14,14 +14,14 @@ left out. Each vertex is ``x, y, z`` float32 and ``red, green, blue`` uchar.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..arrays import ArrayLike, as_disparity_map, as_rgb_image
+from ..atomic import AtomicFile, PathLike
 from ..errors import InputError, ReadError, ShapeError
-from .arrays import ArrayLike, as_disparity_map, as_rgb_image
-from .atomic import AtomicFile, PathLike
+from ..geometry.point_cloud import PointCloud
 from .depth import disparity_to_depth
 
 #: The vertex layout :func:`write_ply` writes: position float32, colour uint8.
@@ -38,14 +38,6 @@ _PLY_TYPES = {
 }  # fmt: skip
 
 _FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
-
-
-@dataclass(frozen=True)
-class PointCloud:
-    """Points ``[N, 3]`` float32 (x, y, z) and their colours ``[N, 3]`` uint8 (RGB)."""
-
-    points: np.ndarray
-    colours: np.ndarray
 
 
 def disparity_to_point_cloud(

@@ -14,9 +14,9 @@ from types import TracebackType
 import cv2
 import numpy as np
 
+from ..arrays import ArrayLike, as_rgb_image
+from ..atomic import AtomicFile, PathLike
 from ..errors import InputError, ShapeError
-from .arrays import ArrayLike, as_rgb_image
-from .atomic import AtomicFile, PathLike
 from .images import rgb_to_bgr
 
 

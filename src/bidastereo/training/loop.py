@@ -38,7 +38,7 @@ from ..errors import CheckpointError, InputError, ShapeError
 from .augmentation import augment_views, crop_clip, render_size
 from ..flow import FlowBackend, create_flow_backend
 from ..flow.base import check_flow_output
-from ..io.atomic import AtomicFile, write_bytes_atomically
+from ..atomic import AtomicFile, write_bytes_atomically
 from ..machine import describe_machine
 from ..metrics import edge_band
 from ..network import BiDAStereoNet

@@ -663,7 +663,7 @@ def save_clip(clip: SyntheticClip, folder: str | os.PathLike[str], *, overwrite:
     """
     from ..errors import OutputExistsError
     from ..io import write_npy_disparity, write_rgb_png
-    from ..io.atomic import write_bytes_atomically
+    from ..atomic import write_bytes_atomically
     from ..io.images import encode_png
 
     folder = Path(folder)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..errors import InputError, ShapeError
+from .errors import InputError, ShapeError
 
 #: An array as the writers accept it.
 ArrayLike = np.ndarray | torch.Tensor

@@ -18,7 +18,7 @@ from collections.abc import Collection
 from pathlib import Path
 from types import TracebackType
 
-from ..errors import InputError, OutputExistsError
+from .errors import InputError, OutputExistsError
 
 #: ``str`` or any :class:`os.PathLike` naming a file.
 PathLike = str | os.PathLike[str]
