@@ -1,5 +1,5 @@
 """The package's import graph: no module imports another that (directly or not) imports it back,
-and nothing but the command line (``bidastereo/apps/cli.py``) imports argparse.
+and nothing but the command line (the package ``bidastereo/apps/cli/``) imports argparse.
 
 Every ``import`` statement counts, also those inside functions (a lazy import hides a cycle
 without removing it); only ``if TYPE_CHECKING:`` blocks are left out, since they never run.
@@ -97,7 +97,7 @@ def test_the_checker_finds_a_cycle():
 def test_the_package_has_no_import_cycle():
     graph = import_graph()
     assert "bidastereo.apps.jobs" in graph and "bidastereo.apps.cli" in graph["bidastereo.__main__"]
-    assert {"bidastereo.apps.jobs"} <= graph["bidastereo.apps.cli"] and {"bidastereo.apps.jobs"} <= graph["bidastereo.apps.distributed"]
+    assert {"bidastereo.apps.jobs"} <= graph["bidastereo.apps.cli.prediction"] and {"bidastereo.apps.jobs"} <= graph["bidastereo.apps.distributed"]
     assert cycles(graph) == []
 
 
@@ -109,4 +109,5 @@ def test_only_the_command_line_imports_argparse():
                 users.append(name)
             elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "argparse" and not node.level:
                 users.append(name)
-    assert sorted(set(users)) == ["bidastereo.apps.cli"]
+    assert "bidastereo.apps.cli" in users, sorted(set(users))
+    assert all(name == "bidastereo.apps.cli" or name.startswith("bidastereo.apps.cli.") for name in users), sorted(set(users))
