@@ -60,6 +60,7 @@ LAYER_FOLDERS = ("apps", "geometry", "inference")
 #: Where the names of a module that is not one level down are documented, besides the moved ones.
 REEXPORTED_MODULES = {
     "bidastereo.atomic": "bidastereo.io", "bidastereo.arrays": "bidastereo.io",
+    "bidastereo.inference.plan": "bidastereo.model",
     "bidastereo.export.graph": "bidastereo.export", "bidastereo.training.loop": "bidastereo.training",
     "bidastereo.training.recipes": "bidastereo.training", "bidastereo.apps.job_spec": "bidastereo.jobs",
     "bidastereo.apps.preparation": "bidastereo.jobs", "bidastereo.apps.segments": "bidastereo.jobs",

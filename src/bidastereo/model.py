@@ -34,6 +34,7 @@ from .inference.inputs import known_length, stereo_pairs
 from .io.frames import RectifiedStereo
 from .network import RAFT, BiDAStereoNet
 from .inference.online import OnlineStream, run_online
+from .inference.plan import InferencePlan
 from .ops import Padding
 from .precision import check_precision, resolve_precision
 from .geometry.rectification import RectifiedGeometry
@@ -56,6 +57,7 @@ if TYPE_CHECKING:
 __all__ = [
     "DEFAULT_SETTINGS",
     "DisparityResult",
+    "InferencePlan",
     "ProgressCallback",
     "StereoVideoModel",
     "check_settings",
@@ -304,6 +306,7 @@ class StereoVideoModel:
         refine_from: int = 0,
         lookahead: int | None = None,
         warm_iters: int | None = None,
+        plan: InferencePlan | None = None,
     ) -> Iterator[tuple[int, Disparity]]:
         """Yield ``(frame index, disparity [H, W])`` in order, each as soon as it is final.
 
@@ -325,10 +328,10 @@ class StereoVideoModel:
         the later windows reuse, and yield nothing (the warm-up windows of such a restart); the
         first window after them yields from its first frame on, as a video's first window does.
         ``schedule="online"`` (with ``lookahead`` and ``warm_iters``) is the engine of :meth:`online`
-        over the input, and takes none of those three.
+        over the input, and takes none of those three. ``plan``: see :meth:`predict`.
         """
         plan, options, backend = self._settings(
-            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead, warm_iters
+            plan, iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead, warm_iters
         )
         if isinstance(refine_from, bool) or not isinstance(refine_from, int) or refine_from < 0:
             raise InputError(f"refine_from must be a frame index (an integer >= 0), got {refine_from!r}")
@@ -389,6 +392,7 @@ class StereoVideoModel:
         progress: bool | ProgressCallback | None = None,
         lookahead: int | None = None,
         warm_iters: int | None = None,
+        plan: InferencePlan | None = None,
     ) -> DisparityResult:
         """Disparity of every frame of a stereo video, ``result.disparity`` ``[T, H, W]``.
 
@@ -422,9 +426,12 @@ class StereoVideoModel:
           settings then apply: TF32 convolutions by default). Off by default, so that fp32 is the
           exact function there too (docs/gpu.md); no effect on other devices and precisions.
         * ``progress``: ``True`` for a tqdm bar, or a callable ``(frames_done, total_or_None)``.
+        * ``plan``: an :class:`~bidastereo.inference.plan.InferencePlan` that holds every setting but
+          ``allow_tf32``, resolved and checked once (as a job does); none of the others may be given
+          with it.
         """
         plan, options, backend = self._settings(
-            iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead, warm_iters
+            plan, iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead, warm_iters
         )
         start = time.perf_counter()
         frames = [disparity for _, disparity in self._stream(left, right, plan, options, backend, progress)]
@@ -454,6 +461,7 @@ class StereoVideoModel:
         precision: str = "fp32",
         allow_tf32: bool = False,
         warm_iters: int | None = None,
+        plan: InferencePlan | None = None,
     ) -> OnlineStream:
         """A live stream: ``push(left, right)`` one pair at a time, each returning the
         ``(index, disparity)`` that became final with it; ``close()`` returns the rest.
@@ -465,12 +473,16 @@ class StereoVideoModel:
         the refinement instead continues the frames shared with the previous push for ``k``
         iterations at the finest scale, the new frame starting from its predecessor's state. The
         other settings are :meth:`predict`'s; those left ``None`` take the checkpoint's
-        recommendation where it applies to this schedule (``iters``), else the defaults. Settings
-        are checked here, frames as they are pushed.
+        recommendation where it applies to this schedule (``iters``), else the defaults; ``plan``
+        (:meth:`predict`'s) must have the ``"online"`` schedule. Settings are checked here, frames as
+        they are pushed.
         """
+        if plan is not None and plan.schedule.name != "online":
+            raise InputError(f"online() runs the 'online' schedule; this plan's is {plan.schedule.name!r}")
         plan, options, backend = self._settings(
-            iters, window, None, carry_state, "online", flow, precision, allow_tf32, lookahead, warm_iters
-        )
+            plan, iters, window, None, carry_state, None if plan is not None else "online", flow, precision, allow_tf32,
+            lookahead, warm_iters,
+        )  # fmt: skip
         return OnlineStream(plan, self.network, backend, self.device, options)
 
     # ----------------------------------------------------------------------------- adaptation
@@ -551,6 +563,7 @@ class StereoVideoModel:
 
     def _settings(
         self,
+        plan: InferencePlan | None,
         iters: int | None,
         window: int | None,
         overlap: int | None,
@@ -562,16 +575,33 @@ class StereoVideoModel:
         lookahead: int | None = None,
         warm_iters: int | None = None,
     ) -> tuple[Schedule, WindowOptions, FlowBackend]:
-        """Fill in the settings not given, then validate every one before any work.
+        """A call's plan (``plan`` as it is, or the settings given resolved against the checkpoint's
+        recommendation), then what this model's device and engine allow, all before any work.
 
-        One clear error for the first bad one."""
-        chosen = resolve_settings(
-            self.recommended, iters=iters, window=window, overlap=overlap, carry_state=carry_state, schedule=schedule,
-            lookahead=lookahead, warm_iters=warm_iters,
-        )
-        iters, plan, carry_state = check_settings(**chosen)
-        if self._engine is not None and getattr(plan, "warm_iters", 0):
-            raise InputError(f"engine={self.engine!r} runs whole windows; warm_iters needs engine='pytorch'")
+        One clear error for the first bad setting."""
+        if plan is None:
+            plan = InferencePlan.resolve(
+                self.recommended, iters=iters, window=window, overlap=overlap, carry_state=carry_state,
+                schedule=schedule, lookahead=lookahead, warm_iters=warm_iters, precision=precision, engine=self.engine,
+            )  # fmt: skip
+            backend = self.flow if flow is None else self._flow_backend(flow)
+        else:
+            if not isinstance(plan, InferencePlan):
+                raise InputError(f"plan must be a bidastereo.inference.plan.InferencePlan, got a {type(plan).__name__}")
+            given = [
+                name
+                for name, value in (
+                    ("iters", iters), ("window", window), ("overlap", overlap), ("carry_state", carry_state),
+                    ("schedule", schedule), ("flow", flow), ("lookahead", lookahead), ("warm_iters", warm_iters),
+                )
+                if value is not None
+            ] + (["precision"] if precision != "fp32" else [])  # fmt: skip
+            if given:
+                raise InputError(f"plan= holds every setting; {', '.join(given)} cannot be given with it")
+            if plan.engine != self.engine:
+                raise InputError(f"the plan is for engine={plan.engine!r}, but this model runs engine={self.engine!r}")
+            backend = self.flow if plan.flow in (None, self.flow.name) else self._flow_backend(plan.flow)
+        precision = plan.precision
         if self._engine is not None and precision == "auto":
             precision = "fp32"  # the graph's only precision
         precision = resolve_precision(precision, self.device)
@@ -579,12 +609,10 @@ class StereoVideoModel:
         if self._engine is not None and precision != "fp32":
             raise InputError(f"engine={self.engine!r} runs the fp32 graph; precision {precision!r} needs engine='pytorch'")
         options = WindowOptions(
-            iters, share_between_windows=plan.name != "official", carry_state=carry_state, precision=precision,
-            allow_tf32=bool(allow_tf32), engine=self._engine,
-        )
-        backend = self.flow if flow is None else self._flow_backend(flow)
-        return plan, options, backend
-
+            plan.iters, share_between_windows=plan.schedule.name != "official", carry_state=plan.carry_state,
+            precision=precision, allow_tf32=bool(allow_tf32), engine=self._engine,
+        )  # fmt: skip
+        return plan.schedule, options, backend
 
 def _config_differences(found: BiDAStereoConfig, given: BiDAStereoConfig, limit: int = 4) -> str:
     """``"stereo.hidden_dim: 64 in the file, 128 given; ..."``: where two configs differ."""

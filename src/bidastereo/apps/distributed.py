@@ -447,12 +447,12 @@ class _PredictionWorker:
 def _extra_settings(job: PredictionJob, segment_frames: int | None) -> dict[str, object]:
     """What ``predict.json`` records beyond ``predict``'s settings: segments of a carrying run
     restart the carried motion state, which changes the values."""
-    from .preparation import checkpoint_metadata, checked_checkpoint, network_settings
+    from .preparation import checkpoint_metadata, checked_checkpoint, inference_plan
 
     if not segment_frames:
         return {}
-    _, network = network_settings(job.network, checkpoint_metadata(checked_checkpoint(job.checkpoint)))
-    return {"segment_frames": segment_frames} if network["carry_state"] else {}
+    plan = inference_plan(job.network, checkpoint_metadata(checked_checkpoint(job.checkpoint)))
+    return {"segment_frames": segment_frames} if plan.carry_state else {}
 
 
 # --------------------------------------------------------------------------------- running jobs

@@ -119,7 +119,7 @@ def run_prediction(
         threads = torch.get_num_threads()
         if model is None:
             model = load_model(prepared, progress=progress is not None and progress is not False)
-        stored = prepared.settings["carry_state"] and segment is None and prepared.settings["schedule"] == "stream"
+        stored = prepared.plan.carry_state and segment is None and prepared.schedule.name == "stream"
         states = MotionStateStore(job.out / MOTION_STATE_FOLDER, stored)  # online runs restart at frame 0
         injected = None
         if inject_from is not None:
@@ -140,16 +140,9 @@ def run_prediction(
         report = progress_reporter(progress, written_total)
         pairs = _pairs_of(prepared.reader, run, prepared.input_size)
         left_images: dict[int, np.ndarray] = {}
-        frames = model.stream(  # every setting given, so the run uses exactly what predict.json records
+        frames = model.stream(  # the plan predict.json records, as it is
             _network_inputs(pairs, job.resize, job.outputs.ply_frames, left_images, run.start),
-            iters=prepared.settings["iters"],
-            window=prepared.settings["window"],
-            overlap=prepared.settings["overlap"],
-            carry_state=prepared.settings["carry_state"],
-            schedule=prepared.settings["schedule"],
-            lookahead=prepared.settings.get("lookahead"),
-            warm_iters=prepared.settings.get("warm_iters"),
-            precision=prepared.settings["precision"],
+            plan=prepared.plan,
             motion_states=injected,
             on_motion_states=store if states.enabled else None,
             refine_from=refine_from,
@@ -226,7 +219,7 @@ def _plan_run(
             first_missing = missing  # else the video and the colour scale need every frame from the first
     written = range(first_missing, wanted.stop)
     run, first_window = restart_segment(prepared.schedule, total, written)
-    if not prepared.settings["carry_state"] or run.start == 0:
+    if not prepared.plan.carry_state or run.start == 0:
         return run, None
     # A killed run has written the frames of a window before the next window stored the state it
     # starts from, so the window that emits the first missing frame may have none: then the

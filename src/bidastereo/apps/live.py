@@ -30,7 +30,7 @@ from ..model import StereoVideoModel, resolve_device
 from ..precision import check_precision, resolve_precision
 from .job_spec import NetworkSettings
 from .jobs import to_input_size
-from .preparation import check_outputs, checked_checkpoint, checkpoint_metadata, network_settings
+from .preparation import check_outputs, checked_checkpoint, checkpoint_metadata, inference_plan, recorded_settings
 from .outputs import OutputOptions, PredictionWriter
 
 __all__ = ["CapturedPair", "LiveJob", "LiveReport", "LiveStereo", "camera_source", "run_live"]
@@ -92,20 +92,19 @@ def run_live(job: LiveJob, model: StereoVideoModel | None = None) -> LiveReport:
     resize = check_frame_size(job.resize)
     network = job.network if job.network.schedule is not None else replace(job.network, schedule="online")
     checkpoint = checked_checkpoint(job.checkpoint)
-    schedule, settings = network_settings(network, checkpoint_metadata(checkpoint))
-    if schedule.name != "online":
-        raise InputError(f"live input runs the 'online' schedule, got schedule {schedule.name!r}; leave it out")
+    plan = inference_plan(network, checkpoint_metadata(checkpoint))
+    if plan.schedule.name != "online":
+        raise InputError(f"live input runs the 'online' schedule, got schedule {plan.schedule.name!r}; leave it out")
     device = resolve_device(network.device)
-    check_precision(resolve_precision(settings["precision"], device), device)
+    check_precision(resolve_precision(plan.precision, device), device)
     writer = PredictionWriter(
         Path(job.out),
         job.outputs,
         {"bidastereo": __version__, "left": str(job.left), "right": None if job.right is None else str(job.right),
          "live": True, "drop": job.drop, "checkpoint": checkpoint, "resize": list(resize) if resize else None,
-         **settings, "device": str(device), "focal": job.outputs.focal,
-         "baseline": job.outputs.baseline, "viz_max": job.outputs.viz_max},
+         **recorded_settings(plan, device, job.outputs)},
         existing="overwrite" if job.overwrite else "refuse",
-        scale_frames=schedule.window_size,
+        scale_frames=plan.schedule.window_size,
     )  # fmt: skip
     writer.check(None)
     source = LiveStereo(job.left, job.right, drop=job.drop)
@@ -115,12 +114,9 @@ def run_live(job: LiveJob, model: StereoVideoModel | None = None) -> LiveReport:
     try:
         if model is None:
             model = StereoVideoModel.from_pretrained(
-                checkpoint, flow=settings["flow"], device=network.device, engine=network.engine
+                checkpoint, flow=plan.flow, device=network.device, engine=network.engine
             )
-        live = model.online(
-            lookahead=settings["lookahead"], window=settings["window"], iters=settings["iters"],
-            carry_state=settings["carry_state"], precision=settings["precision"], warm_iters=settings["warm_iters"],
-        )  # fmt: skip
+        live = model.online(plan=plan)
         return _predict_live(live, source, writer, resize, job)
     finally:
         source.close()

@@ -1,6 +1,7 @@
 """A job checked before any work: every field, the input and the output folder, and the network
-settings resolved once (:func:`prepare_prediction`, :class:`PreparedPrediction`); what
-``predict.json`` records (:func:`run_settings`).
+settings resolved once into an :class:`~bidastereo.inference.plan.InferencePlan`
+(:func:`inference_plan`, :func:`prepare_prediction`, :class:`PreparedPrediction`); what
+``predict.json`` records (:func:`run_settings`, from that plan).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+import torch
 
 from .._version import __version__
 from ..errors import CheckpointError, InputError
@@ -20,11 +22,11 @@ from ..flow import registered_flow_backends
 from ..geometry.rectification import estimate_rectification
 from ..geometry.rectification_check import check_rectification
 from ..hub import PRETRAINED, list_pretrained, packaged_checkpoint
+from ..inference.plan import InferencePlan
 from ..inference.schedule import Schedule
-from ..inference.settings import check_settings
 from ..io import RectifiedStereo, StereoFrameFolders, StereoReader, open_stereo
 from ..io.images import FrameSize
-from ..model import StereoVideoModel, resolve_device, resolve_settings
+from ..model import StereoVideoModel, resolve_device
 from ..precision import INFERENCE_PRECISIONS, check_precision, resolve_precision
 from ..weights import TrainedMetadata, read_trained_metadata
 from .job_spec import NetworkSettings, PredictionJob
@@ -32,7 +34,8 @@ from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, OutputOptions, Predicti
 
 __all__ = [
     "PreparedPrediction", "check_job", "check_outputs", "check_point_cloud_frames", "checked_checkpoint",
-    "checkpoint_metadata", "first_frame_size", "load_model", "network_settings", "prepare_prediction", "run_settings",
+    "checkpoint_metadata", "first_frame_size", "inference_plan", "load_model", "prepare_prediction", "recorded_settings",
+    "run_settings",
 ]
 
 logger = logging.getLogger(__name__)
@@ -43,13 +46,22 @@ class PreparedPrediction:
 
     job: PredictionJob
     checkpoint: str  # as given, or the resolved file path
-    schedule: Schedule
-    settings: Mapping[str, object]  # every network setting as used (predict.json's values)
+    plan: InferencePlan  # every network setting as used
     reader: StereoReader
     names: list[str] | None  # the left images' stems of frame folders; None for videos
     input_size: FrameSize
     writer: PredictionWriter
     rectification_note: str | None = None  # what the rectification stage measured, for the command line
+
+    @property
+    def schedule(self) -> Schedule:
+        """The plan's schedule."""
+        return self.plan.schedule
+
+    @property
+    def settings(self) -> Mapping[str, object]:
+        """The plan as ``predict.json`` records it (:meth:`InferencePlan.record`)."""
+        return self.plan.record()
 
     @property
     def total(self) -> int | None:
@@ -128,7 +140,7 @@ def check_job(job: PredictionJob) -> None:
                 "a job of a frame range cannot write viz.mp4, nor viz PNGs without viz_max (their colour scale "
                 "comes from the video's first window)"
             )
-    network_settings(network, checkpoint_metadata(checked_checkpoint(job.checkpoint)))
+    inference_plan(network, checkpoint_metadata(checked_checkpoint(job.checkpoint)))
 
 
 def checked_checkpoint(value: str) -> str:
@@ -157,10 +169,11 @@ def checkpoint_metadata(checkpoint: str) -> TrainedMetadata | None:
     return None  # the downloaded names are the authors' checkpoints, which recommend nothing
 
 
-def network_settings(network: NetworkSettings, trained: TrainedMetadata | None) -> tuple[Schedule, dict[str, object]]:
-    """The schedule and every network setting of a run: the ones given, else the checkpoint's
-    recommendation, else the library's defaults (:func:`~bidastereo.model.resolve_settings`)."""
-    chosen = resolve_settings(
+def inference_plan(network: NetworkSettings, trained: TrainedMetadata | None) -> InferencePlan:
+    """The plan of a run: each network setting given, else the checkpoint's recommendation, else the
+    library's default (:meth:`InferencePlan.resolve`); the flow backend given, else the checkpoint's
+    (``"raft"`` for the authors' checkpoints)."""
+    return InferencePlan.resolve(
         trained.recommended if trained is not None else {},
         iters=network.iters,
         window=network.window,
@@ -169,47 +182,36 @@ def network_settings(network: NetworkSettings, trained: TrainedMetadata | None) 
         schedule=network.schedule,
         lookahead=network.lookahead,
         warm_iters=network.warm_iters,
-    )
-    iters, schedule, carry_state = check_settings(**chosen)
-    return schedule, {
-        "iters": iters,
-        "window": schedule.window_size,
-        "overlap": getattr(schedule, "overlap", None),
-        "carry_state": carry_state,
-        "schedule": schedule.name,
-        "flow": network.flow or (trained.flow if trained is not None else "raft"),
-        "precision": network.precision,
-    } | ({"lookahead": schedule.lookahead, "warm_iters": schedule.warm_iters} if schedule.name == "online" else {}) | (
-        # earlier runs recorded none of these
-        {"engine": network.engine} if network.engine != "pytorch" else {}
+        precision=network.precision,
+        flow=network.flow or (trained.flow if trained is not None else "raft"),
+        engine=network.engine,
     )
 
 
 def run_settings(
-    job: PredictionJob, checkpoint: str, network: Mapping[str, object], extra: Mapping[str, object] | None = None
+    job: PredictionJob, checkpoint: str, plan: InferencePlan, extra: Mapping[str, object] | None = None
 ) -> dict[str, object]:
-    """Everything that determines the output values, as used; a resume requires the same."""
+    """Everything that determines the output values, as used (``plan``'s record among them); a
+    resume requires the same."""
     checkpoint_path = Path(checkpoint).expanduser()
-    options = job.outputs
     return {
         "bidastereo": __version__,
         "left": str(job.left.resolve()),
         "right": str(job.right.resolve()) if job.right is not None else None,
         "checkpoint": str(checkpoint_path.resolve()) if checkpoint_path.is_file() else checkpoint,
         "resize": list(job.resize) if job.resize else None,
-        "iters": network["iters"],
-        "window": network["window"],
-        "overlap": network["overlap"],
-        "carry_state": network["carry_state"],
-        "schedule": network["schedule"],
-        "flow": network["flow"],
-        "precision": network["precision"],
-        "device": str(resolve_device(job.network.device)),  # float results differ between devices
-        "focal": options.focal,
-        "baseline": options.baseline,
-        "viz_max": options.viz_max,
+    } | recorded_settings(plan, resolve_device(job.network.device), job.outputs) | {
         "rectification": _rectification_record(job),
-    } | {key: network[key] for key in ("lookahead", "warm_iters", "engine") if key in network} | dict(extra or {})
+    } | dict(extra or {})
+
+
+def recorded_settings(plan: InferencePlan, device: torch.device, outputs: OutputOptions) -> dict[str, object]:
+    """What ``predict.json`` records of how a run computes and scales its values, for jobs and live
+    runs alike: the plan's record, the device (float results differ between devices) and the
+    outputs' focal length, baseline and colour scale."""
+    return plan.record() | {
+        "device": str(device), "focal": outputs.focal, "baseline": outputs.baseline, "viz_max": outputs.viz_max,
+    }  # fmt: skip
 
 
 def _rectification_record(job: PredictionJob) -> dict[str, object] | None:
@@ -256,8 +258,8 @@ def prepare_prediction(
     check_job(job)
     device = resolve_device(job.network.device)
     checkpoint = checked_checkpoint(job.checkpoint)
-    schedule, network = network_settings(job.network, checkpoint_metadata(checkpoint))
-    check_precision(resolve_precision(network["precision"], device), device)
+    plan = inference_plan(job.network, checkpoint_metadata(checkpoint))
+    check_precision(resolve_precision(plan.precision, device), device)
     calibration = (job.calibration[0] if len(job.calibration) == 1 else job.calibration) or None
     reader = open_stereo(job.left, job.right, calibration=calibration, alpha=job.alpha)
     names = reader.frame_names if isinstance(reader, (StereoFrameFolders, RectifiedStereo)) else None
@@ -270,15 +272,15 @@ def prepare_prediction(
     writer = PredictionWriter(
         job.out,
         job.outputs,
-        run_settings(job, checkpoint, network, extra_settings),
+        run_settings(job, checkpoint, plan, extra_settings),
         existing=policy,
-        scale_frames=schedule.window_size,
+        scale_frames=plan.schedule.window_size,
         folder_ready=folder_ready,
         rectification=reader.rectification if isinstance(reader, RectifiedStereo) else None,
     )
     writer.check(names)
     reader, note = _rectification_stage(job, reader)
-    return PreparedPrediction(job, checkpoint, schedule, network, reader, names, input_size, writer, note)
+    return PreparedPrediction(job, checkpoint, plan, reader, names, input_size, writer, note)
 
 
 def _rectification_stage(job: PredictionJob, reader: StereoReader) -> tuple[StereoReader, str | None]:
@@ -297,6 +299,6 @@ def _rectification_stage(job: PredictionJob, reader: StereoReader) -> tuple[Ster
 def load_model(prepared: PreparedPrediction, *, progress: bool = False) -> StereoVideoModel:
     """The model of a prepared job (its checkpoint, flow backend and device)."""
     return StereoVideoModel.from_pretrained(
-        prepared.checkpoint, flow=prepared.settings["flow"], device=prepared.job.network.device, progress=progress,
+        prepared.checkpoint, flow=prepared.plan.flow, device=prepared.job.network.device, progress=progress,
         engine=prepared.job.network.engine,
     )
