@@ -43,10 +43,15 @@ def test_a_plan_and_loose_settings_are_refused_together():
     plan = InferencePlan.resolve(model.recommended, iters=2, window=3)
     with pytest.raises(InputError, match="plan= holds every setting; iters, precision cannot be given with it"):
         model.predict(left, right, plan=plan, iters=4, precision="bf16")
-    with pytest.raises(InputError, match="plan must be a bidastereo.inference.plan.InferencePlan, got a dict"):
-        model.predict(left, right, plan={"iters": 2})
     with pytest.raises(InputError, match="the plan is for engine='onnxruntime', but this model runs engine='pytorch'"):
         model.predict(left, right, plan=InferencePlan.resolve(model.recommended, iters=2, engine="onnxruntime"))
+
+
+@pytest.mark.outside_annotations
+def test_a_plan_that_is_not_one_is_refused():
+    left, right = random_clip(frames=3)
+    with pytest.raises(InputError, match="plan must be a bidastereo.inference.plan.InferencePlan, got a dict"):
+        tiny_model().predict(left, right, plan={"iters": 2})
 
 
 def test_resolving_checks_every_setting_once():
