@@ -65,7 +65,7 @@ def test_resolving_checks_every_setting_once():
 
 def test_the_record_is_what_predict_json_holds(tmp_path):
     """A job's predict.json takes its settings from the plan's record (one place for jobs and live runs)."""
-    from bidastereo.jobs import NetworkSettings, PredictionJob, prepare_prediction
+    from bidastereo.apps.jobs import NetworkSettings, PredictionJob, prepare_prediction
     from bidastereo.training.synthetic import SceneOptions, generate_clip, save_clip
 
     save_clip(generate_clip(0, SceneOptions(height=64, width=64, frames=3)), tmp_path / "clip")
