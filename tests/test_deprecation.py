@@ -76,3 +76,15 @@ def test_a_rename_must_match_the_signature():
         renamed_argument("kernel_size", "size", since="0.3", removed_in="0.4")(function)
     with pytest.raises(TypeError, match="still has a parameter 'window'"):
         renamed_argument("window", "window", since="0.3", removed_in="0.4")(function)
+
+
+def test_the_cascade_outputs_authors_names_still_read_with_a_warning():
+    import torch
+
+    from bidastereo.network import CascadeOutput
+
+    output = CascadeOutput(torch.zeros(2, 1, 8, 8), (), torch.ones(2, 3, 1, 1))
+    with pytest.warns(DeprecationWarning, match="CascadeOutput.disparity_flow is now CascadeOutput.x_flow"):
+        assert output.disparity_flow is output.x_flow
+    with pytest.warns(DeprecationWarning, match="motion_state_1_16 is now CascadeOutput.coarsest_motion_state"):
+        assert output.motion_state_1_16 is output.coarsest_motion_state

@@ -157,7 +157,7 @@ def test_the_graph_starts_uncarried_frames_from_the_learned_state(tiny_export) -
     inputs = window_inputs(network.config, 4, 128, 128, seed=1, carried=[False] * 4)
     with torch.no_grad():
         features = network.encode(torch.cat(inputs[:2]))
-        expected = network.refine(features[:4], features[4:], inputs[2], inputs[3], 4, 2).disparity_flow[:, 0].abs()
+        expected = network.refine(features[:4], features[4:], inputs[2], inputs[3], 4, 2).x_flow[:, 0].abs()
     graph = OnnxWindow(tiny_export.path, threads=1)
     assert_close_px(graph(*inputs)[0], expected)
     other_state = (*inputs[:4], torch.randn_like(inputs[4]), inputs[5])

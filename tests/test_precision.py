@@ -127,7 +127,7 @@ def test_the_cascade_accumulates_disparity_in_float32_under_autocast():
         features = network.encode(torch.rand(4, 3, 64, 64) * 255)
         assert features.dtype == torch.bfloat16  # the convolutions did run in bf16
         output = network.refine(features[:2], features[2:], flows, flows, 2, 4, all_predictions=True)
-    assert output.disparity_flow.dtype == torch.float32
+    assert output.x_flow.dtype == torch.float32
     assert all(prediction.dtype == torch.float32 for prediction in output.predictions)
 
 

@@ -36,7 +36,7 @@ def single_pass(model, left, right, iters):
     with torch.inference_mode():
         forward, backward = RAFTFlow(model.raft).compute(right, list(range(len(right) - 1)))
         output = model.network.refine(model.network.encode(left), model.network.encode(right), forward, backward, len(left), iters)
-    return padding.crop(output.disparity_flow[:, 0]).abs()
+    return padding.crop(output.x_flow[:, 0]).abs()
 
 
 @pytest.mark.parametrize("schedule", ["stream", "official"])
@@ -92,7 +92,7 @@ def test_carried_state_enters_the_next_window_at_1_16():
 
     def spy(*args, **kwargs):
         output = refine(*args, **kwargs)
-        calls.append((kwargs.get("initial_motion_state"), output.motion_state_1_16))
+        calls.append((kwargs.get("initial_motion_state"), output.coarsest_motion_state))
         return output
 
     model.network.refine = spy

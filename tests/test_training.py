@@ -146,7 +146,7 @@ def test_stream_training_carries_the_first_windows_state(tiny_recipe, tmp_path, 
     def spy(self, *args, initial_motion_state=None, **kwargs):
         seen.append(initial_motion_state)
         output = original(self, *args, initial_motion_state=initial_motion_state, **kwargs)
-        seen.append(output.motion_state_1_16)
+        seen.append(output.coarsest_motion_state)
         return output
 
     monkeypatch.setattr(BiDAStereoNet, "refine", spy)

@@ -41,8 +41,8 @@ def test_upsampling_where_the_cascade_ended_gives_its_output_bit_for_bit(with_re
     with torch.no_grad():
         output = network.refine(left, right, forward, backward, 4, 4, images=images if with_refinement else None)
         again = network.upsample(output.finest, images if with_refinement else None)
-    assert torch.equal(again, output.disparity_flow)
-    assert output.finest.disparity_flow.shape == (4, 2, 8, 12)  # the finest scale (1/4 here), before upsampling
+    assert torch.equal(again, output.x_flow)
+    assert output.finest.flow.shape == (4, 2, 8, 12)  # the finest scale (1/4 here), before upsampling
 
 
 def test_two_warm_calls_of_two_iterations_are_one_of_four():
@@ -54,9 +54,9 @@ def test_two_warm_calls_of_two_iterations_are_one_of_four():
         twice = network.continue_refinement(left, right, forward, backward, 4, 2, start)
         twice = network.continue_refinement(left, right, forward, backward, 4, 2, twice)
         once = network.continue_refinement(left, right, forward, backward, 4, 4, start)
-    for name in ("disparity_flow", "hidden", "motion_state"):
+    for name in ("flow", "hidden", "motion_state"):
         assert torch.equal(getattr(twice, name), getattr(once, name)), name
-    assert not torch.equal(once.disparity_flow, start.disparity_flow)  # the iterations did something
+    assert not torch.equal(once.flow, start.flow)  # the iterations did something
 
 
 def test_a_new_frame_starts_from_its_predecessor_brought_along_the_flow():
@@ -68,17 +68,17 @@ def test_a_new_frame_starts_from_its_predecessor_brought_along_the_flow():
         moved = network.start_next_frame(previous, left[3:4], torch.full((1, 2, 8, 12), 1.0))
         fresh = network.build_scales(left, right, forward, backward, 4)[-1].hidden[3:4]
     # Zero flow: the same disparity and state (bilinear sampling at the pixel centres, to rounding).
-    torch.testing.assert_close(still.disparity_flow, previous.disparity_flow, atol=1e-6, rtol=0)
+    torch.testing.assert_close(still.flow, previous.flow, atol=1e-6, rtol=0)
     torch.testing.assert_close(still.motion_state, previous.motion_state, atol=1e-6, rtol=0)
     assert torch.equal(still.hidden, fresh)  # the GRU state of its own features, as every stage starts
     # One pixel right and down: the frame's pixel (y, x) takes its predecessor's (y + 1, x + 1).
-    torch.testing.assert_close(moved.disparity_flow[..., :-1, :-1], previous.disparity_flow[..., 1:, 1:])
+    torch.testing.assert_close(moved.flow[..., :-1, :-1], previous.flow[..., 1:, 1:])
 
 
 def test_state_selection_and_concatenation_round_trip():
     state = RefinementState(torch.randn(4, 2, 3, 3), torch.randn(4, 5, 3, 3), torch.randn(4, 2, 3, 3))
     again = RefinementState.cat([state[0:1], state[1:3], state[3:4]])
-    assert all(torch.equal(getattr(again, n), getattr(state, n)) for n in ("disparity_flow", "hidden", "motion_state"))
+    assert all(torch.equal(getattr(again, n), getattr(state, n)) for n in ("flow", "hidden", "motion_state"))
 
 
 def pushed(live, left, right):

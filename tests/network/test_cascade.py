@@ -18,10 +18,10 @@ def test_each_video_of_a_batch_uses_its_own_right_bank():
     frames, size = 3, (8, 8)
     left, right = torch.randn(2 * frames, 32, *size), torch.randn(2 * frames, 32, *size)
     forward, backward = torch.randn(2 * (frames - 1), 2, *size), torch.randn(2 * (frames - 1), 2, *size)
-    batched = network.refine(left, right, forward, backward, frames, iters=2).disparity_flow
+    batched = network.refine(left, right, forward, backward, frames, iters=2).x_flow
     for video in range(2):
         f, p = slice(video * frames, (video + 1) * frames), slice(video * (frames - 1), (video + 1) * (frames - 1))
-        alone = network.refine(left[f], right[f], forward[p], backward[p], frames, iters=2).disparity_flow
+        alone = network.refine(left[f], right[f], forward[p], backward[p], frames, iters=2).x_flow
         torch.testing.assert_close(batched[f], alone, atol=1e-5, rtol=1e-5)
 
 
@@ -37,8 +37,8 @@ def test_a_narrower_configuration_needs_no_code_change():
     assert features.shape == (2, 32, 32, 32)
     zero = torch.zeros(1, 2, 32, 32)
     output = network.refine(features, features, zero, zero, 2, iters=2, all_predictions=True)
-    assert output.disparity_flow.shape == (2, 1, 128, 128) and len(output.predictions) == 4
-    assert output.motion_state_1_16.shape == (2, config.stereo.motion_state_dim, 8, 8)
+    assert output.x_flow.shape == (2, 1, 128, 128) and len(output.predictions) == 4
+    assert output.coarsest_motion_state.shape == (2, config.stereo.motion_state_dim, 8, 8)
 
 
 def test_configs_are_frozen_and_validated():

@@ -122,9 +122,9 @@ def test_every_prediction_and_the_final_disparity(networks, golden_forward):
     assert predictions.shape == g["predictions"].shape  # 2 + 2 + 4 iterations
     error = (predictions - g["predictions"]).abs()
     assert error.max() <= 1e-3 and error.mean() <= 1e-4, (error.max().item(), error.mean().item())
-    final = (output.disparity_flow[:, 0] - g["disparity"]).abs()
+    final = (output.x_flow[:, 0] - g["disparity"]).abs()
     assert final.max() <= 1e-3 and final.mean() <= 1e-4
-    assert torch.equal(output.disparity_flow, output.predictions[-1])
+    assert torch.equal(output.x_flow, output.predictions[-1])
 
 
 @torch.inference_mode()
@@ -135,5 +135,5 @@ def test_end_to_end_from_images(networks, golden_forward):
     left, right = g["left"].float(), g["right"].float()
     forward, backward = RAFTFlow(raft).compute(right, [0, 1, 2])
     output = network.refine(network.encode(left), network.encode(right), forward, backward, 4, 4)
-    error = (output.disparity_flow[:, 0] - g["disparity"]).abs()
+    error = (output.x_flow[:, 0] - g["disparity"]).abs()
     assert error.max() <= 1e-3 and error.mean() <= 1e-4

@@ -38,9 +38,9 @@ def test_a_fresh_refinement_is_the_identity_on_the_network_it_is_added_to():
     (left, right), (forward, backward), images = _window()
     before = plain.refine(left, right, forward, backward, 3, iters=2, all_predictions=True)
     after = refined.refine(left, right, forward, backward, 3, iters=2, all_predictions=True, images=images)
-    assert torch.equal(before.disparity_flow, after.disparity_flow)
+    assert torch.equal(before.x_flow, after.x_flow)
     assert len(after.predictions) == len(before.predictions) + 1  # the refined one is supervised too
-    assert torch.equal(after.predictions[-1], after.disparity_flow)
+    assert torch.equal(after.predictions[-1], after.x_flow)
 
 
 @torch.inference_mode()
@@ -48,9 +48,9 @@ def test_a_trained_residual_changes_the_disparity_and_images_are_required():
     torch.manual_seed(1)
     network = BiDAStereoNet(tiny_config().with_refinement()).eval()
     (left, right), (forward, backward), images = _window()
-    fresh = network.refine(left, right, forward, backward, 3, iters=2, images=images).disparity_flow
+    fresh = network.refine(left, right, forward, backward, 3, iters=2, images=images).x_flow
     torch.nn.init.normal_(network.refinement.residual.weight, std=0.1)
-    trained = network.refine(left, right, forward, backward, 3, iters=2, images=images).disparity_flow
+    trained = network.refine(left, right, forward, backward, 3, iters=2, images=images).x_flow
     assert trained.shape == fresh.shape and not torch.allclose(trained, fresh)
     with pytest.raises(ValueError, match="needs images"):
         network.refine(left, right, forward, backward, 3, iters=2)

@@ -66,7 +66,7 @@ class WindowGraph(nn.Module):
             features[:frames], features[frames:], flow_forward, flow_backward, frames, self.iters,
             initial_motion_state=state, images=(left, right) if self.network.refinement is not None else None,
         )  # fmt: skip
-        return output.disparity_flow[:, 0].abs(), output.motion_state_1_16
+        return output.x_flow[:, 0].abs(), output.coarsest_motion_state
 
 
 def example_inputs(config: BiDAStereoConfig, frames: int, height: int, width: int) -> tuple[Tensor, ...]:

@@ -82,7 +82,7 @@ class WindowRunner:
         for key, state in self.states.items():
             self.states[key] = owned(state)
         for key, refined in self.refined.items():
-            self.refined[key] = RefinementState(*(owned(x) for x in (refined.disparity_flow, refined.hidden, refined.motion_state)))
+            self.refined[key] = RefinementState(*(owned(x) for x in (refined.flow, refined.hidden, refined.motion_state)))
 
     @torch.inference_mode()
     def run(
@@ -163,7 +163,7 @@ class WindowRunner:
                     left, right, forward, backward, len(frames), self.options.iters, initial_motion_state=initial_state,
                     images=images,
                 )
-                disparity, states = output.disparity_flow[:, 0].abs(), output.motion_state_1_16
+                disparity, states = output.x_flow[:, 0].abs(), output.coarsest_motion_state
                 if keep_refined:
                     for position, frame in enumerate(frames):
                         self.refined[frame] = output.finest[position : position + 1]

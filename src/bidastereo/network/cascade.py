@@ -6,6 +6,7 @@ per-frame features can be cached and shared between overlapping windows of a vid
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -27,33 +28,53 @@ class RefinementState:
     """Where the finest scale's iterations left each frame (``[bT, ...]`` at that scale).
 
     What a warm start continues from (:meth:`BiDAStereoNet.continue_refinement`), and what
-    :meth:`BiDAStereoNet.upsample` turns into the output: ``disparity_flow`` is the signed flow
+    :meth:`BiDAStereoNet.upsample` turns into the output: ``flow`` is the signed flow
     ``[bT, 2, h, w]`` before the convex upsampling (disparity = -x), ``hidden`` the GRU state,
     ``motion_state`` the motion state ``M``.
     """
 
-    disparity_flow: Tensor
+    flow: Tensor
     hidden: Tensor
     motion_state: Tensor
 
     def __getitem__(self, frames: slice | list[int]) -> RefinementState:
         """The state of some frames (a slice or a list of positions along ``bT``)."""
-        return RefinementState(self.disparity_flow[frames], self.hidden[frames], self.motion_state[frames])
+        return RefinementState(self.flow[frames], self.hidden[frames], self.motion_state[frames])
 
     @staticmethod
     def cat(states: list[RefinementState]) -> RefinementState:
         """Frames' states joined along ``bT``, in order."""
-        return RefinementState(*(torch.cat([getattr(s, name) for s in states]) for name in ("disparity_flow", "hidden", "motion_state")))
+        return RefinementState(*(torch.cat([getattr(s, name) for s in states]) for name in ("flow", "hidden", "motion_state")))
 
 
 @dataclass(frozen=True)
 class CascadeOutput:
     """What one window's refinement produces (sequence tensors are ``[b * T, ...]``)."""
 
-    disparity_flow: Tensor  # [bT, 1, H, W] signed x flow of the last iteration, refined if configured (disparity = -x)
+    x_flow: Tensor  # [bT, 1, H, W] signed x flow of the last iteration, refined if configured (disparity = -x)
     predictions: tuple[Tensor, ...]  # every iteration's [bT, 1, H, W] (then the refined one), only if asked for
-    motion_state_1_16: Tensor  # [bT, 48, h16, w16] motion state at the end of the coarsest (1/16) stage
+    coarsest_motion_state: Tensor  # [bT, state, h, w] motion state at the end of the coarsest stage (1/16 or 1/32)
     finest: RefinementState | None = None  # where the finest scale's iterations ended, before upsampling
+
+    @property
+    def disparity_flow(self) -> Tensor:
+        """Deprecated (0.3, removed in 0.4): :attr:`x_flow`, the authors' name."""
+        _renamed("disparity_flow", "x_flow")
+        return self.x_flow
+
+    @property
+    def motion_state_1_16(self) -> Tensor:
+        """Deprecated (0.3, removed in 0.4): :attr:`coarsest_motion_state` (the coarsest scale may be 1/32)."""
+        _renamed("motion_state_1_16", "coarsest_motion_state")
+        return self.coarsest_motion_state
+
+
+def _renamed(old: str, new: str) -> None:
+    warnings.warn(
+        f"CascadeOutput.{old} is now CascadeOutput.{new} (since bidastereo 0.3); {old} will stop working in 0.4",
+        DeprecationWarning,
+        stacklevel=3,
+    )
 
 
 @dataclass(frozen=True)
@@ -156,7 +177,7 @@ class BiDAStereoNet(nn.Module):
         """
         scale = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames, finest_only=True)[0]
         finest, _ = self._run_scale(
-            scale, iters, start.disparity_flow, start.hidden, start.motion_state, frames, None, (0, 0), upsample=False
+            scale, iters, start.flow, start.hidden, start.motion_state, frames, None, (0, 0), upsample=False
         )
         return finest
 
@@ -173,7 +194,7 @@ class BiDAStereoNet(nn.Module):
         hidden = _pool(torch.tanh(left_features[:, : self.config.stereo.hidden_dim]), pool)
         size = hidden.shape[-2:]
         flow = flow_forward if pool == 1 else resize_flow(flow_forward, size, 1 / pool)
-        disparity = warp(previous.disparity_flow, flow.to(previous.disparity_flow.dtype))
+        disparity = warp(previous.flow, flow.to(previous.flow.dtype))
         return RefinementState(disparity, hidden, warp(previous.motion_state, flow.to(previous.motion_state.dtype)))
 
     def upsample(
@@ -182,11 +203,11 @@ class BiDAStereoNet(nn.Module):
         images: tuple[Float[Tensor, "batch_frames 3 full_height full_width"], Float[Tensor, "batch_frames 3 full_height full_width"]] | None = None,
     ) -> Float[Tensor, "batch_frames 1 full_height full_width"]:
         """The output of a finest-scale state: convex upsampling, then the edge refinement if configured
-        (``images`` as :meth:`refine` takes them). Of :meth:`refine`'s ``finest`` it is its ``disparity_flow``."""
+        (``images`` as :meth:`refine` takes them). Of :meth:`refine`'s ``finest`` it is its ``x_flow``."""
         if self.refinement is not None and images is None:
             raise ValueError("this network has an edge refinement (config.stereo.refinement): upsample() needs images=(left, right)")
         mask = self.update_block.upsampling_mask(state.hidden)
-        final = convex_upsample(state.disparity_flow, mask, self.config.stereo.upsample_rate)[:, :1]
+        final = convex_upsample(state.flow, mask, self.config.stereo.upsample_rate)[:, :1]
         return final if self.refinement is None else -self.refinement(-final, *images)
 
     def _run_scale(

@@ -287,7 +287,7 @@ def batch_loss(network: BiDAStereoNet, backend: FlowBackend, batch: Batch, recip
         return loss, epe
     first, output, _ = _window_loss(network, backend, batch, slice(0, recipe.frames), recipe)
     # The second window's shared frames start from the first's 1/16 motion state, as with carry_state.
-    state = output.motion_state_1_16.unflatten(0, (batch.left.shape[0], recipe.frames))
+    state = output.coarsest_motion_state.unflatten(0, (batch.left.shape[0], recipe.frames))
     carried = state[:, recipe.frames - recipe.overlap :].detach()
     fresh = network.initial_motion_state(recipe.frames - recipe.overlap, *state.shape[-2:])
     initial = torch.cat([carried, fresh.unsqueeze(0).expand(state.shape[0], -1, -1, -1, -1)], dim=1).flatten(0, 1)
@@ -518,7 +518,7 @@ class Trainer:
                 output = window_predictions(
                     network, self.backend, batch.left.to(self.device), batch.right.to(self.device), self.recipe.iters, all_predictions=False
                 )
-                errors.append(_epe(output.disparity_flow, batch.disparity.to(self.device), batch.valid.to(self.device)))
+                errors.append(_epe(output.x_flow, batch.disparity.to(self.device), batch.valid.to(self.device)))
         return float(np.mean(errors))
 
     def run(
