@@ -35,14 +35,16 @@ class Packaged:
         return round(1.07 * self.measured_epe[seed], 2)
 
 
-#: The shipped files. bidastereo-compact (compact-general-stream, step 250) was measured on an
-#: Intel Xeon Skylake on 2026-12-15 (compact-general step 500 measured 6.982 and 2.611 on these
-#: clips, 0.2.0's file 6.345 and 2.965); bidastereo-fast (fast-7, step 1200, with the edge
+#: The shipped files. bidastereo-compact (compact-photo, step 1200, with the edge refinement) was
+#: measured on an AMD EPYC with avx512_bf16 on 2026-12-25 (the files before it: compact-general-stream
+#: step 250, 7.473 and 2.584, measured on an Intel Xeon Skylake; compact-general step 500, 6.982
+#: and 2.611; 0.2.0's file 6.345 and 2.965); bidastereo-fast (fast-7, step 1200, with the edge
 #: refinement) on an AMD EPYC with avx512_bf16 on 2026-12-25 (the files before it: fast-6, step
 #: 900, 10.902 and 4.136; fast-5, step 1800, 11.266 and 4.405; fast-4, step 1800, 10.761 and 4.371).
 PACKAGED = {
     "bidastereo-compact": Packaged(
-        "bidastereo-compact", BiDAStereoConfig.compact(), "compact", {TEST_SEED + 1000: 7.473, TEST_SEED + 1001: 2.584}
+        "bidastereo-compact", BiDAStereoConfig.compact().with_refinement(), "compact+refinement",
+        {TEST_SEED + 1000: 9.161, TEST_SEED + 1001: 2.381},
     ),
     "bidastereo-fast": Packaged(
         "bidastereo-fast", BiDAStereoConfig.fast().with_refinement(), "fast+refinement",

@@ -312,7 +312,7 @@ def test_bad_settings_of_a_trained_model_are_still_rejected(loaded):
 @pytest.mark.parametrize(
     "name, config, phrase",
     [
-        ("bidastereo-compact", BiDAStereoConfig.compact(), "compact model trained by this library"),
+        ("bidastereo-compact", BiDAStereoConfig.compact().with_refinement(), "compact model trained by this library"),
         ("bidastereo-fast", BiDAStereoConfig.fast().with_refinement(), "fast model trained by this library"),
     ],
 )

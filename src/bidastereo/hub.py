@@ -102,10 +102,11 @@ PRETRAINED: dict[str, PretrainedWeights] = {
         filename="bidastereo-compact.safetensors",
         packaged="bidastereo-compact.safetensors",
         description=(
-            "The compact model trained by this library on synthetic stereo video with DIS optical flow "
-            "(BiDAStereoConfig.compact(), no RAFT weights; runs with flow='dis'). Shipped in the package."
+            "The compact model trained by this library on synthetic stereo video with DIS optical flow, "
+            "photographic textures included (BiDAStereoConfig.compact().with_refinement(): with the "
+            "image-guided edge refinement; no RAFT weights; runs with flow='dis'). Shipped in the package."
         ),
-        num_parameters=1_743_856,  # BiDAStereoNet(BiDAStereoConfig.compact()): its whole state dict
+        num_parameters=1_759_089,  # BiDAStereoNet(BiDAStereoConfig.compact().with_refinement()): its whole state dict
     ),
     "bidastereo-fast": PretrainedWeights(
         name="bidastereo-fast",
