@@ -144,7 +144,7 @@ def test_no_temporary_file_exists_before_the_with_block(tmp_path: Path) -> None:
 def test_interrupt_right_after_creating_the_temporary_file_removes_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from bidastereo.io import atomic
+    from bidastereo import atomic
 
     def interrupted_close(descriptor: int) -> None:  # the file exists now; Ctrl-C arrives
         real_close(descriptor)
