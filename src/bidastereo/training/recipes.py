@@ -245,6 +245,11 @@ FAST_6_ABLATION_REFINEMENT_RECIPE = replace(
 FAST_7_RECIPE = replace(
     FAST_6_RECIPE, steps=1200, learning_rate=1e-4, seed=970_000, init="weights/fast-6-step900.safetensors",
 )
+#: The fast model's eighth stretch (issue 33): more hours on the photographic data, ``fast-7``'s
+#: recipe from its committed weights (``weights/fast-7-step1200.safetensors``, the shipped
+#: ``bidastereo-fast``), fresh clips (seeds from 990,000), 2400 steps at the same 1e-4 peak.
+#: ``bidastereo train runs/fast-8 --recipe fast-8`` (docs/training.md).
+FAST_8_RECIPE = replace(FAST_7_RECIPE, steps=2400, seed=990_000, init="weights/fast-7-step1200.safetensors")
 #: The compact model's fine-tune of issue 33: the shipped ``bidastereo-compact`` (stream stretch 1,
 #: ``weights/compact-general-stream-step250.safetensors``) with the edge refinement added (it starts
 #: as the identity) on its own crops and disparities with the photographic data, stream-trained with
@@ -265,6 +270,6 @@ RECIPES = {
     "fast-2": FAST_2_RECIPE, "fast-3": FAST_3_RECIPE, "fast-4": FAST_4_RECIPE,
     "fast-5": FAST_5_RECIPE, "fast-6": FAST_6_RECIPE, "fast-6-ablation-both": FAST_6_ABLATION_BOTH_RECIPE,
     "fast-6-ablation-textures": FAST_6_ABLATION_TEXTURES_RECIPE,
-    "fast-6-ablation-refinement": FAST_6_ABLATION_REFINEMENT_RECIPE, "fast-7": FAST_7_RECIPE,
+    "fast-6-ablation-refinement": FAST_6_ABLATION_REFINEMENT_RECIPE, "fast-7": FAST_7_RECIPE, "fast-8": FAST_8_RECIPE,
     "compact-photo": COMPACT_PHOTO_RECIPE, "default": Recipe(),
 }
