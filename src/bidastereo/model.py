@@ -335,11 +335,13 @@ class StereoVideoModel:
         )
         if isinstance(refine_from, bool) or not isinstance(refine_from, int) or refine_from < 0:
             raise InputError(f"refine_from must be a frame index (an integer >= 0), got {refine_from!r}")
-        if plan.name == "online" and (motion_states is not None or on_motion_states is not None or refine_from):
+        if plan.schedule.name == "online" and (motion_states is not None or on_motion_states is not None or refine_from):
             raise InputError(
                 "motion_states, on_motion_states and refine_from restart 'stream' runs; the 'online' schedule takes none"
             )
-        return self._stream(left, right, plan, options, backend, progress, motion_states, on_motion_states, refine_from)
+        return self._stream(
+            left, right, plan.schedule, options, backend, progress, motion_states, on_motion_states, refine_from
+        )
 
     def _stream(
         self,
@@ -434,19 +436,11 @@ class StereoVideoModel:
             plan, iters, window, overlap, carry_state, schedule, flow, precision, allow_tf32, lookahead, warm_iters
         )
         start = time.perf_counter()
-        frames = [disparity for _, disparity in self._stream(left, right, plan, options, backend, progress)]
+        frames = [disparity for _, disparity in self._stream(left, right, plan.schedule, options, backend, progress)]
         elapsed = time.perf_counter() - start
-        settings = {
-            "iters": options.iters,
-            "window": plan.window_size,
-            "overlap": getattr(plan, "overlap", None),
-            "carry_state": options.carry_state,
-            "schedule": plan.name,
-            "flow": backend.name,
-            "precision": options.precision,
-            "allow_tf32": options.allow_tf32,
-            "device": str(self.device),
-        } | ({"lookahead": plan.lookahead, "warm_iters": plan.warm_iters} if plan.name == "online" else {})
+        settings = plan.record() | {
+            "flow": backend.name, "precision": options.precision, "allow_tf32": options.allow_tf32, "device": str(self.device),
+        }  # fmt: skip
         geometry = left.geometry if isinstance(left, RectifiedStereo) and right is None else None
         return DisparityResult(torch.stack(frames), settings, elapsed, geometry)
 
@@ -477,13 +471,13 @@ class StereoVideoModel:
         (:meth:`predict`'s) must have the ``"online"`` schedule. Settings are checked here, frames as
         they are pushed.
         """
-        if plan is not None and plan.schedule.name != "online":
-            raise InputError(f"online() runs the 'online' schedule; this plan's is {plan.schedule.name!r}")
         plan, options, backend = self._settings(
             plan, iters, window, None, carry_state, None if plan is not None else "online", flow, precision, allow_tf32,
             lookahead, warm_iters,
         )  # fmt: skip
-        return OnlineStream(plan, self.network, backend, self.device, options)
+        if plan.schedule.name != "online":
+            raise InputError(f"online() runs the 'online' schedule; this plan's is {plan.schedule.name!r}")
+        return OnlineStream(plan.schedule, self.network, backend, self.device, options)
 
     # ----------------------------------------------------------------------------- adaptation
     def adapt(
@@ -574,7 +568,7 @@ class StereoVideoModel:
         allow_tf32: bool = False,
         lookahead: int | None = None,
         warm_iters: int | None = None,
-    ) -> tuple[Schedule, WindowOptions, FlowBackend]:
+    ) -> tuple[InferencePlan, WindowOptions, FlowBackend]:
         """A call's plan (``plan`` as it is, or the settings given resolved against the checkpoint's
         recommendation), then what this model's device and engine allow, all before any work.
 
@@ -612,7 +606,8 @@ class StereoVideoModel:
             plan.iters, share_between_windows=plan.schedule.name != "official", carry_state=plan.carry_state,
             precision=precision, allow_tf32=bool(allow_tf32), engine=self._engine,
         )  # fmt: skip
-        return plan.schedule, options, backend
+        return plan, options, backend
+
 
 def _config_differences(found: BiDAStereoConfig, given: BiDAStereoConfig, limit: int = 4) -> str:
     """``"stereo.hidden_dim: 64 in the file, 128 given; ..."``: where two configs differ."""

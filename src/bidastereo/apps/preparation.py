@@ -34,8 +34,8 @@ from .outputs import DISPARITY_SUFFIXES, VISUALISATIONS, OutputOptions, Predicti
 
 __all__ = [
     "PreparedPrediction", "check_job", "check_outputs", "check_point_cloud_frames", "checked_checkpoint",
-    "checkpoint_metadata", "first_frame_size", "inference_plan", "load_model", "prepare_prediction", "recorded_settings",
-    "run_settings",
+    "checkpoint_metadata", "first_frame_size", "inference_plan", "load_model", "network_record", "prepare_prediction",
+    "recorded_settings", "run_settings",
 ]
 
 logger = logging.getLogger(__name__)
@@ -60,8 +60,8 @@ class PreparedPrediction:
 
     @property
     def settings(self) -> Mapping[str, object]:
-        """The plan as ``predict.json`` records it (:meth:`InferencePlan.record`)."""
-        return self.plan.record()
+        """The plan as ``predict.json`` records it (:func:`network_record`)."""
+        return network_record(self.plan)
 
     @property
     def total(self) -> int | None:
@@ -205,11 +205,17 @@ def run_settings(
     } | dict(extra or {})
 
 
+def network_record(plan: InferencePlan) -> dict[str, object]:
+    """The plan as ``predict.json`` records it: :meth:`InferencePlan.record`, and the engine when it
+    is not PyTorch (earlier runs recorded none)."""
+    return plan.record() | ({"engine": plan.engine} if plan.engine != "pytorch" else {})
+
+
 def recorded_settings(plan: InferencePlan, device: torch.device, outputs: OutputOptions) -> dict[str, object]:
     """What ``predict.json`` records of how a run computes and scales its values, for jobs and live
-    runs alike: the plan's record, the device (float results differ between devices) and the
+    runs alike: :func:`network_record`, the device (float results differ between devices) and the
     outputs' focal length, baseline and colour scale."""
-    return plan.record() | {
+    return network_record(plan) | {
         "device": str(device), "focal": outputs.focal, "baseline": outputs.baseline, "viz_max": outputs.viz_max,
     }  # fmt: skip
 

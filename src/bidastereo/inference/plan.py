@@ -64,9 +64,9 @@ class InferencePlan:
         return cls(iters, plan, carry_state, precision, flow, engine)
 
     def record(self) -> dict[str, object]:
-        """The plan as a run records it (``predict.json``): iters, window, overlap, carry_state,
-        schedule, flow (when named), precision; lookahead and warm_iters with the ``"online"``
-        schedule; engine when it is not PyTorch (runs recorded none of these before)."""
+        """The settings as a run reports them (``result.settings``, ``predict.json``): iters,
+        window, overlap, carry_state, schedule, flow (when named), precision; lookahead and
+        warm_iters with the ``"online"`` schedule."""
         schedule = self.schedule
         return {
             "iters": self.iters,
@@ -76,4 +76,4 @@ class InferencePlan:
             "schedule": schedule.name,
         } | ({"flow": self.flow} if self.flow is not None else {}) | {"precision": self.precision} | (
             {"lookahead": schedule.lookahead, "warm_iters": schedule.warm_iters} if schedule.name == "online" else {}
-        ) | ({"engine": self.engine} if self.engine != "pytorch" else {})
+        )
