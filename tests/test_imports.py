@@ -1,5 +1,6 @@
 """The package's import graph: no module imports another that (directly or not) imports it back,
-and nothing but the command line (the package ``bidastereo/apps/cli/``) imports argparse.
+no layer imports one above it, and nothing but the command line (the package
+``bidastereo/apps/cli/``) imports argparse.
 
 Every ``import`` statement counts, also those inside functions (a lazy import hides a cycle
 without removing it); only ``if TYPE_CHECKING:`` blocks are left out, since they never run.
@@ -99,6 +100,37 @@ def test_the_package_has_no_import_cycle():
     assert "bidastereo.apps.jobs" in graph and "bidastereo.apps.cli" in graph["bidastereo.__main__"]
     assert {"bidastereo.apps.jobs"} <= graph["bidastereo.apps.cli.prediction"] and {"bidastereo.apps.jobs"} <= graph["bidastereo.apps.distributed"]
     assert cycles(graph) == []
+
+
+#: The layers (a folder, or a module at the package's root) that a layer never imports, as the
+#: folders' docstrings say: the network at the bottom, then the inference engine, the model and the
+#: layers that build on it. The export layer implements the inference layer's window-engine
+#: protocol and registers itself there; the model knows it by name only.
+NEVER_IMPORTED = {
+    "network": {"inference", "model", "export", "geometry", "io", "training", "adaptation", "apps"},
+    "inference": {"model", "export", "geometry", "io", "training", "adaptation", "apps"},
+    "geometry": {"io", "inference", "model", "export", "training", "adaptation", "apps"},
+    "io": {"inference", "model", "export", "training", "adaptation", "apps"},
+    "export": {"model", "geometry", "io", "training", "adaptation", "apps"},
+    "model": {"export", "apps"},
+    "training": {"model", "export", "apps"},
+}
+
+
+def layer(module: str) -> str:
+    """``bidastereo.inference.plan`` and ``bidastereo.inference``: ``inference``; ``bidastereo``: ``bidastereo``."""
+    return module.split(".")[1] if "." in module else module
+
+
+def test_no_layer_imports_one_above_it():
+    upward = sorted(
+        f"{name} -> {target}"
+        for name, targets in import_graph().items()
+        for target in targets
+        if layer(target) in NEVER_IMPORTED.get(layer(name), ())
+    )
+    assert upward == []
+    assert layer("bidastereo.inference.plan") == "inference" and layer("bidastereo.model") == "model"
 
 
 def test_only_the_command_line_imports_argparse():

@@ -26,11 +26,11 @@ import torch
 from torch import Tensor
 
 from .config import BiDAStereoConfig
-from .export.engine import OnnxRuntimeEngine, make_engine
 from .errors import CheckpointError, InputError
 from .flow import FlowBackend, create_flow_backend
 from .hub import resolve_checkpoint
 from .inference.inputs import known_length, stereo_pairs
+from .inference.window_engine import WindowEngine, make_engine
 from .io.frames import RectifiedStereo
 from .network import RAFT, BiDAStereoNet
 from .inference.online import OnlineStream, run_online
@@ -170,7 +170,7 @@ class StereoVideoModel:
         device: torch.device | str | None = None,
         recommended: Mapping[str, object] | None = None,
         metadata: Mapping[str, object] | None = None,
-        engine: str | OnnxRuntimeEngine = "pytorch",
+        engine: str | WindowEngine = "pytorch",
     ) -> None:
         problems = recommended_problems(recommended or {})
         if problems:

@@ -117,6 +117,11 @@ def check_job(job: PredictionJob) -> None:
     """The checks of a job's own fields, its checkpoint and its network settings with the
     checkpoint's recommendation (its header only is read; not the input): one
     :class:`InputError` (or :class:`~bidastereo.errors.CheckpointError`) for the first bad one."""
+    _checked_job_plan(job)
+
+
+def _checked_job_plan(job: PredictionJob) -> tuple[str, InferencePlan]:
+    """:func:`check_job`'s checks; the checked checkpoint and the job's plan, resolved once."""
     if not isinstance(job, PredictionJob):
         raise InputError(f"expected a bidastereo.apps.jobs.PredictionJob, got a {type(job).__name__}")
     _check_rectification_options(job)
@@ -140,7 +145,8 @@ def check_job(job: PredictionJob) -> None:
                 "a job of a frame range cannot write viz.mp4, nor viz PNGs without viz_max (their colour scale "
                 "comes from the video's first window)"
             )
-    inference_plan(network, checkpoint_metadata(checked_checkpoint(job.checkpoint)))
+    checkpoint = checked_checkpoint(job.checkpoint)
+    return checkpoint, inference_plan(network, checkpoint_metadata(checkpoint))
 
 
 def checked_checkpoint(value: str) -> str:
@@ -261,10 +267,8 @@ def prepare_prediction(
     ``folder_ready``: another process prepared the output folder (:mod:`bidastereo.distributed`,
     whose segments share it).
     """
-    check_job(job)
+    checkpoint, plan = _checked_job_plan(job)
     device = resolve_device(job.network.device)
-    checkpoint = checked_checkpoint(job.checkpoint)
-    plan = inference_plan(job.network, checkpoint_metadata(checkpoint))
     check_precision(resolve_precision(plan.precision, device), device)
     calibration = (job.calibration[0] if len(job.calibration) == 1 else job.calibration) or None
     reader = open_stereo(job.left, job.right, calibration=calibration, alpha=job.alpha)

@@ -19,10 +19,12 @@ its config, settings and the package version as metadata (:func:`read_onnx_metad
 Exporting needs the ``[onnx]`` extra: onnx, onnxruntime and onnxscript (PyTorch's exporter).
 
 The folder holds the export layer: the graph (:mod:`.graph`, whose names this package exports)
-and the engine that runs a model's windows on it (:mod:`.engine`, a window engine of
-:mod:`bidastereo.inference.window_engine` by its shape). It may import the network, ``io``,
-``ops``, ``config``, ``hub`` (the cache of exported graphs) and the inference layer's settings;
-the model imports it, never the reverse.
+and the engine that runs a model's windows on it (:mod:`.engine`, registered as
+``engine="onnxruntime"`` in :mod:`bidastereo.inference.window_engine`, whose protocol it
+implements). It may import the network, ``ops``, ``config``, ``hub`` (the cache of exported
+graphs), ``weights`` and the inference layer (its settings and the engine registry); nothing but
+the package's ``__init__`` (which registers the engine) and the applications imports it: the
+model knows the engine by its name only.
 """
 
 from .graph import (

@@ -1,7 +1,8 @@
 """What runs a window's stereo network: PyTorch (the default), or onnxruntime on an exported graph.
 
 :class:`OnnxRuntimeEngine` is a :class:`~bidastereo.inference.window_engine.WindowEngine`, the
-protocol the streaming loop calls, so the inference layer never imports this one.
+protocol the streaming loop calls, registered there as ``"onnxruntime"`` when this module is
+imported (the package's ``__init__`` does), so neither the inference layer nor the model imports it.
 
 ``StereoVideoModel(..., engine="onnxruntime")`` (or ``from_pretrained(..., engine=...)``) gives
 the model an :class:`OnnxRuntimeEngine`: the schedules, the caches of features and flows, and
@@ -25,6 +26,7 @@ import torch
 from .._version import __version__
 from ..errors import InputError
 from ..hub import cache_dir
+from ..inference.window_engine import make_engine, register_engine, registered_engines
 from ..network import BiDAStereoNet
 from ..weights import network_sha256
 from .graph import OnnxWindow, export_network, require_onnx
@@ -32,9 +34,6 @@ from .graph import OnnxWindow, export_network, require_onnx
 __all__ = ["ENGINES", "OnnxRuntimeEngine", "make_engine"]
 
 logger = logging.getLogger(__name__)
-
-#: The engines a model can run its windows on.
-ENGINES = ("pytorch", "onnxruntime")
 #: The window a cached graph is traced on (its axes are dynamic): 5 frames at the smallest padded size.
 _TRACE_FRAMES = 5
 _OPSET = 18
@@ -94,20 +93,8 @@ class OnnxRuntimeEngine:
             return self._windows[iters]
 
 
-def make_engine(
-    engine: str | OnnxRuntimeEngine | None, network: BiDAStereoNet, device: torch.device
-) -> OnnxRuntimeEngine | None:
-    """The engine object for a model (``None`` for PyTorch), after checking the name and the device.
+register_engine("onnxruntime", OnnxRuntimeEngine, devices=("cpu",))  # onnxruntime's CPU provider, fp32
 
-    An :class:`OnnxRuntimeEngine` given (for its own cache folder or threads) must be the model's network's."""
-    if engine is None or engine == "pytorch":
-        return None
-    if not isinstance(engine, OnnxRuntimeEngine) and engine != "onnxruntime":
-        raise InputError(f"engine must be one of {ENGINES} or an OnnxRuntimeEngine, got {engine!r}")
-    if device.type != "cpu":
-        raise InputError(f"engine='onnxruntime' runs on onnxruntime's CPU provider; use device='cpu' (got {device})")
-    if isinstance(engine, OnnxRuntimeEngine):
-        if engine.network is not network:
-            raise InputError("this OnnxRuntimeEngine was built for another network than the model's")
-        return engine
-    return OnnxRuntimeEngine(network)
+#: The engines a model can run its windows on, once this module has registered its own
+#: (:func:`bidastereo.inference.window_engine.registered_engines` also lists engines registered later).
+ENGINES = registered_engines()

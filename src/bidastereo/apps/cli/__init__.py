@@ -35,7 +35,7 @@ import re
 import sys
 from collections.abc import Sequence
 
-from ... import __version__
+from ..._version import __version__
 from ...errors import BiDAStereoError
 from .checkpoints import add_convert_arguments, add_export_arguments
 from .evaluation import add_demo_arguments, add_evaluate_arguments

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from ...errors import InputError
-from ...export.engine import ENGINES
+from ...inference.window_engine import registered_engines
 from ...flow import registered_flow_backends
 from ...hub import list_pretrained
 from ...precision import INFERENCE_PRECISIONS
@@ -274,7 +274,7 @@ def add_prediction_options(run: argparse.ArgumentParser) -> None:
     )
     run.add_argument("--device", help="cpu, cuda, cuda:1, mps (default: CUDA, else MPS, else CPU)")
     run.add_argument(
-        "--engine", choices=ENGINES, default="pytorch",
+        "--engine", choices=registered_engines(), default="pytorch",
         help="what runs the stereo network: pytorch (default) or onnxruntime (CPU, fp32; the [onnx] extra; the "
         "network is exported to ONNX once per --iters, into the cache folder: docs/export.md)",
     )
