@@ -10,6 +10,7 @@ import pytest
 
 from bidastereo.geometry.calibration import (
     StereoCalibration,
+    calibration_paths,
     read_calibration,
     read_kalibr_calibration,
     read_middlebury_calibration,
@@ -263,3 +264,12 @@ def test_the_calibration_is_frozen_and_its_arrays_read_only():
         calibration.unit = "mm"
     with pytest.raises(ValueError):
         calibration.rotation[0, 0] = 2.0
+
+
+def test_a_calibration_is_one_file_or_a_pair():
+    assert calibration_paths("rig.yml") == (Path("rig.yml"),)
+    assert calibration_paths(Path("rig.yml")) == (Path("rig.yml"),)
+    assert calibration_paths(["intrinsics.yml", Path("extrinsics.yml")]) == (Path("intrinsics.yml"), Path("extrinsics.yml"))
+    for files, shown in ((["a.yml", "b.yml", "c.yml"], "got 3: a.yml b.yml c.yml"), ((), "got 0: none")):
+        with pytest.raises(InputError, match=f"one file or a pair of files .*{shown}"):
+            calibration_paths(files)

@@ -184,6 +184,19 @@ def test_an_estimated_rectification(rig: RenderedRig):
         rectification.depth_on_left(np.ones((HEIGHT, WIDTH), np.float32))
 
 
+def test_a_rectification_from_homographies_warps_as_opencv_does(rig: RenderedRig):
+    shift = np.array([[1.0, 0.0, 3.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # the right view 3 px to the right
+    rectification = Rectification.from_homographies((HEIGHT, WIDTH), np.eye(3), shift, source="two homographies")
+    left, right = rectification.rectify(rig.left.image, rig.right.image)
+    assert np.array_equal(left, rig.left.image) and rectification.geometry is None
+    expected = cv2.warpPerspective(rig.right.image, shift, (WIDTH, HEIGHT))
+    assert np.abs(right[:, 4:].astype(int) - expected[:, 4:].astype(int)).max() <= 1
+    points = np.array([[10.0, 20.0], [30.5, 7.25]])
+    assert np.allclose(rectification.rectify_points(points, "right"), points + [3.0, 0.0])
+    with pytest.raises(InputError, match="finite 3x3 matrices"):
+        Rectification.from_homographies((HEIGHT, WIDTH), np.eye(3), np.eye(2), source="bad")
+
+
 def test_an_estimate_needs_texture():
     flat = np.full((HEIGHT, WIDTH, 3), 90, np.uint8)
     with pytest.raises(InputError, match="too little texture"):

@@ -84,7 +84,9 @@ class StereoConfig:
     gru_wide_kernel: int = 15  # first layer of the horizontal gates
     gru_kernel: int = 5  # every other GRU kernel, spatial and temporal
     head_dim: int = 256  # hidden width of the disparity and mask heads
-    upsample_rate: int = 4  # convex upsampling rate of every scale: the finest scale's reciprocal
+    # Convex upsampling rate of every scale: the finest scale's reciprocal, which it follows from when
+    # not given (None); saved configs hold the value, which must agree.
+    upsample_rate: int | None = None
     # The cascade's resolutions, coarse to fine, as reciprocals of the frame size: the released
     # (16, 8, 4) refines at 1/16, 1/8 and 1/4; (16, 8) ends at 1/8 with 8x convex upsampling.
     scales: tuple[int, ...] = (16, 8, 4)
@@ -101,6 +103,8 @@ class StereoConfig:
         _require(len(self.scales) >= 1 and all(s in (4, 8, 16, 32) for s in self.scales)
                  and list(self.scales) == sorted(set(self.scales), reverse=True),
                  f"scales must be distinct values of 4, 8, 16, 32 from coarse to fine, got {self.scales}")
+        if self.upsample_rate is None:
+            object.__setattr__(self, "upsample_rate", self.scales[-1])
         _require(self.upsample_rate == self.scales[-1],
                  f"upsample_rate ({self.upsample_rate}) must equal the finest scale ({self.scales[-1]}): "
                  "the last convex upsampling reaches the full resolution")
@@ -168,7 +172,6 @@ class BiDAStereoConfig:
             motion_flow_dims=(32, 16),
             gru_wide_kernel=7,
             head_dim=64,
-            upsample_rate=8,
             scales=(16, 8),
             factored_head=True,
         )

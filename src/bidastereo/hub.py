@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING
 
 from tqdm import tqdm
 
-from .errors import CheckpointError, DownloadError
+from .errors import CheckpointError, DownloadError, InputError
 from .atomic import write_bytes_atomically
 
 if TYPE_CHECKING:
@@ -92,7 +92,7 @@ class PretrainedWeights:
 
     def __post_init__(self) -> None:
         if (self.url is None) == (self.packaged is None):
-            raise ValueError(f"checkpoint entry {self.name!r} needs exactly one of url and packaged")
+            raise InputError(f"checkpoint entry {self.name!r} needs exactly one of url and packaged")
 
 
 PRETRAINED: dict[str, PretrainedWeights] = {

@@ -17,6 +17,8 @@ import torch.nn.functional as F
 from jaxtyping import Float, Real, Shaped
 from torch import Tensor
 
+from .errors import ShapeError
+
 
 def coordinate_grid(
     height: int, width: int, *, device: torch.device | None = None, dtype: torch.dtype = torch.float32
@@ -60,7 +62,7 @@ def warp(
     ``(+s, 0)`` moves content ``s`` pixels to the left. Zero flow is the identity.
     """
     if image.shape[-2:] != flow.shape[-2:]:
-        raise ValueError(f"image size {tuple(image.shape[-2:])} differs from flow size {tuple(flow.shape[-2:])}")
+        raise ShapeError(f"image size {tuple(image.shape[-2:])} differs from flow size {tuple(flow.shape[-2:])}")
     grid = coordinate_grid(*flow.shape[-2:], device=flow.device, dtype=flow.dtype)
     return bilinear_sample(image, (grid + flow).permute(0, 2, 3, 1))
 
@@ -82,7 +84,7 @@ def local_correlation(
     """
     channels = left.shape[1]
     if right.shape[1] % channels:
-        raise ValueError(f"right has {right.shape[1]} channels, not a multiple of left's {channels}")
+        raise ShapeError(f"right has {right.shape[1]} channels, not a multiple of left's {channels}")
     right = right.to(left.dtype)
     if left.dtype in (torch.bfloat16, torch.float16):
         return banded_correlation(left, right, window)

@@ -7,6 +7,7 @@ import torch
 from model_helpers import tiny_config
 
 from bidastereo.config import BiDAStereoConfig, EncoderConfig, StereoConfig
+from bidastereo.errors import InputError
 from bidastereo.network import RAFT, BiDAStereoNet
 
 
@@ -56,3 +57,11 @@ def test_defaults_are_the_official_architecture():
     assert config.iters == 20 and config.raft.iters == 10
     assert config.stereo.correlation_windows == ((1, 9), (3, 3)) and config.stereo.motion_state_dim == 48
     assert sum(p.numel() for p in RAFT(config.raft).parameters()) == 5_257_536  # spec section 8
+
+
+def test_the_upsampling_rate_follows_from_the_finest_scale():
+    assert StereoConfig().upsample_rate == 4 and StereoConfig(scales=(16, 8)).upsample_rate == 8
+    assert BiDAStereoConfig.fast().to_dict()["stereo"]["upsample_rate"] == 8  # saved configs keep the value
+    assert StereoConfig(scales=(16, 8), upsample_rate=8) == StereoConfig(scales=(16, 8))
+    with pytest.raises(InputError, match=r"upsample_rate \(4\) must equal the finest scale \(8\)"):
+        StereoConfig(scales=(16, 8), upsample_rate=4)

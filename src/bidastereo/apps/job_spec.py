@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from ..geometry.calibration import calibration_paths
 from .outputs import OutputOptions
 
 __all__ = ["ExistingOutputs", "NetworkSettings", "PredictionJob", "PredictionReport"]
@@ -73,8 +74,7 @@ class PredictionJob:
     check_rectification: bool = True
 
     def __post_init__(self) -> None:
-        calibration = (self.calibration,) if isinstance(self.calibration, (str, os.PathLike)) else self.calibration
-        object.__setattr__(self, "calibration", tuple(Path(path) for path in calibration))
+        object.__setattr__(self, "calibration", calibration_paths(self.calibration) if self.calibration else ())
         object.__setattr__(self, "left", Path(self.left))
         object.__setattr__(self, "right", None if self.right is None else Path(self.right))
         object.__setattr__(self, "out", Path(self.out))

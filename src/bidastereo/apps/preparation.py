@@ -99,8 +99,6 @@ def check_outputs(options: OutputOptions, *, calibrated: bool = False) -> None:
 
 def _check_rectification_options(job: PredictionJob) -> None:
     """A calibration of one or two files, or auto_rectify (without depth), not both; alpha in range."""
-    if len(job.calibration) > 2:
-        raise InputError(f"calibration is one file or a pair of files, got {len(job.calibration)}")
     if job.calibration and job.auto_rectify:
         raise InputError("pass a calibration or auto_rectify (--rectify auto), not both")
     if job.auto_rectify and (job.outputs.depth or job.outputs.ply_frames):
@@ -237,6 +235,8 @@ def _rectification_record(job: PredictionJob) -> dict[str, object] | None:
 
 def first_frame_size(reader: StereoReader) -> FrameSize:
     """Read the first pair (so that an unreadable input fails before any work) for its size."""
+    if isinstance(reader, RectifiedStereo):  # open_stereo read its first pair for the maps, of this size
+        return reader.rectification.size
     with closing(iter(reader)) as pairs:
         pair = next(pairs, None)
     if pair is None:
@@ -270,8 +270,7 @@ def prepare_prediction(
     checkpoint, plan = _checked_job_plan(job)
     device = resolve_device(job.network.device)
     check_precision(resolve_precision(plan.precision, device), device)
-    calibration = (job.calibration[0] if len(job.calibration) == 1 else job.calibration) or None
-    reader = open_stereo(job.left, job.right, calibration=calibration, alpha=job.alpha)
+    reader = open_stereo(job.left, job.right, calibration=job.calibration or None, alpha=job.alpha)
     names = reader.frame_names if isinstance(reader, (StereoFrameFolders, RectifiedStereo)) else None
     input_size = first_frame_size(reader)
     if reader.frame_count is not None:

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ..errors import ShapeError
+from ..errors import InputError, ShapeError
 from ..memory import FREE_MEMORY_SHARE, available_memory, raft_pairs_that_fit
 from ..network.raft import RAFT, CorrelationPyramid, EncodedFrames
 from ..ops import owned, resize, resize_flow
@@ -49,11 +49,11 @@ class RAFTFlow(FlowBackend):
         scale: float = 1.0,
     ) -> None:
         if pairs_per_batch < 1:
-            raise ValueError(f"pairs_per_batch must be at least 1, got {pairs_per_batch}")
+            raise InputError(f"pairs_per_batch must be at least 1, got {pairs_per_batch}")
         if max_memory is not None and max_memory < 1:
-            raise ValueError(f"max_memory must be a positive number of bytes, got {max_memory}")
+            raise InputError(f"max_memory must be a positive number of bytes, got {max_memory}")
         if not 0 < scale <= 1:
-            raise ValueError(f"scale must be in (0, 1], got {scale}")
+            raise InputError(f"scale must be in (0, 1], got {scale}")
         self.network = network.eval()
         self.scale = scale
         self.pairs_per_batch = pairs_per_batch

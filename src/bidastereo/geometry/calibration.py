@@ -28,6 +28,7 @@ library does not rectify.
 from __future__ import annotations
 
 import math
+import os
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
@@ -44,6 +45,7 @@ __all__ = [
     "CameraModel",
     "Numbers",
     "StereoCalibration",
+    "calibration_paths",
     "read_calibration",
     "read_kalibr_calibration",
     "read_middlebury_calibration",
@@ -198,6 +200,18 @@ def _build(source: str, keys: dict[str, str], *values: object, **options: object
 
 
 # --------------------------------------------------------------------------------- reading
+def calibration_paths(files: PathLike | Sequence[PathLike]) -> tuple[Path, ...]:
+    """A calibration's files, one or a pair (what :func:`read_calibration` takes), as a tuple of
+    paths: the one place that rule is checked."""
+    paths = (files,) if isinstance(files, (str, os.PathLike)) or not isinstance(files, Sequence) else tuple(files)
+    if not 1 <= len(paths) <= 2:
+        raise InputError(
+            f"a calibration is one file or a pair of files (intrinsics + extrinsics, left + right camera_info), "
+            f"got {len(paths)}: {' '.join(str(path) for path in paths) or 'none'}"
+        )
+    return tuple(Path(path) for path in paths)
+
+
 def read_calibration(path: PathLike, second: PathLike | None = None) -> StereoCalibration:
     """Read a calibration, the format found from the file: see the module's list.
 

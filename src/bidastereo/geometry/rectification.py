@@ -79,10 +79,12 @@ class RectifiedGeometry:
 class Rectification:
     """The rectifying maps of a rig for frames of ``size`` ``(height, width)``, computed once.
 
-    Build it with :meth:`from_calibration` or :func:`estimate_rectification`. :attr:`geometry` is
-    the rectified camera (``None`` for an uncalibrated rectification, whose depth is relative
-    only); :attr:`calibration` the rectified rig's calibration (``None`` likewise); :attr:`rotations`
-    the rectifying rotations R1, R2 (original to rectified camera frame) of a calibrated one.
+    Build it with :meth:`from_calibration` (a calibrated rig, or frames rectified already),
+    :meth:`from_homographies` (an uncalibrated rig), or :func:`estimate_rectification` (the
+    homographies estimated from the frames). :attr:`geometry` is the rectified camera (``None``
+    for an uncalibrated rectification, whose depth is relative only); :attr:`calibration` the
+    rectified rig's calibration (``None`` likewise); :attr:`rotations` the rectifying rotations
+    R1, R2 (original to rectified camera frame) of a calibrated one.
     """
 
     def __init__(
@@ -171,6 +173,18 @@ class Rectification:
             (height, width), left_maps, right_maps, geometry=geometry, calibration=rectified,
             source=calibration.source, original=calibration, rotations=(r1, r2),
         )  # fmt: skip
+
+    @classmethod
+    def from_homographies(
+        cls, size: tuple[int, int], left_homography: np.ndarray, right_homography: np.ndarray, *, source: str
+    ) -> Rectification:
+        """An uncalibrated rectification of frames of ``size``: each view warped by its 3x3 homography
+        (as ``cv2.warpPerspective``); no geometry, so its depth is relative only."""
+        homographies = tuple(np.asarray(h, dtype=np.float64) for h in (left_homography, right_homography))
+        if any(h.shape != (3, 3) or not np.isfinite(h).all() for h in homographies):
+            raise InputError("the homographies of a rectification must be finite 3x3 matrices")
+        maps = [_homography_maps(homography, tuple(size)) for homography in homographies]
+        return cls(size, maps[0], maps[1], geometry=None, calibration=None, source=source, homographies=homographies)
 
     @classmethod
     def _identity(cls, calibration: StereoCalibration, size: tuple[int, int]) -> Rectification:
@@ -384,11 +398,9 @@ def estimate_rectification(
     shift = np.array([[1.0, 0.0, offset], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     right_homography = shift @ right_homography
     left_rectified, right_rectified = rectified(left_homography, left_points), rectified(right_homography, right_points)
-    maps = [_homography_maps(homography, size) for homography in (left_homography, right_homography)]
-    rectification = Rectification(
-        size, maps[0], maps[1], geometry=None, calibration=None, source="the rectification estimated from the frames",
-        homographies=(left_homography, right_homography),
-    )  # fmt: skip
+    rectification = Rectification.from_homographies(
+        size, left_homography, right_homography, source="the rectification estimated from the frames"
+    )
     residual = float(np.median(np.abs(left_rectified[:, 1] - right_rectified[:, 1])))
     logger.info("estimated a rectification from %d matches: residual median |dy| %.2f px", len(left_points), residual)
     return rectification, residual

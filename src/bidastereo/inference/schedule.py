@@ -344,7 +344,7 @@ class OnlineSchedule(Schedule):
     #: ``k > 0``: a push continues the frames it shares with the previous one from where that push
     #: left them, with ``k`` iterations at the finest scale, and starts the new frame from its
     #: predecessor's state (a warm start; docs/streaming.md). The windows and owners are the same.
-    warm_iters: int = 0
+    warm_iters: int = DEFAULT_WARM_ITERS
 
     def __post_init__(self) -> None:
         window_size = _integer(self.window_size, "window")

@@ -15,7 +15,7 @@ from __future__ import annotations
 import abc
 import re
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import closing
 from pathlib import Path
 
@@ -24,7 +24,7 @@ import numpy as np
 
 from ..atomic import PathLike
 from ..errors import InputError, ReadError, ShapeError
-from ..geometry.calibration import StereoCalibration, read_calibration
+from ..geometry.calibration import StereoCalibration, calibration_paths, read_calibration
 from ..geometry.rectification import Rectification, RectifiedGeometry
 from .images import FrameSize, bgr_to_rgb, check_frame_size, read_rgb_image, resize_frame
 
@@ -327,7 +327,7 @@ def open_stereo(
     right: PathLike | None = None,
     *,
     resize: FrameSize | None = None,
-    calibration: StereoCalibration | PathLike | tuple[PathLike, PathLike] | None = None,
+    calibration: StereoCalibration | PathLike | Sequence[PathLike] | None = None,
     alpha: float = 0.0,
 ) -> StereoReader:
     """Open a stereo input, choosing the reader from what the paths are.
@@ -348,7 +348,7 @@ def open_stereo(
     if resize is not None:
         raise InputError("resize cannot be combined with a calibration, which is for the frames' own resolution")
     if not isinstance(calibration, StereoCalibration):
-        calibration = read_calibration(*(calibration if isinstance(calibration, tuple) else (calibration,)))
+        calibration = read_calibration(*calibration_paths(calibration))
     with closing(iter(reader)) as pairs:
         first = next(pairs, None)
     if first is None:

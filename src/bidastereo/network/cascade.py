@@ -15,6 +15,7 @@ from jaxtyping import Float
 from torch import Tensor, nn
 
 from ..config import BiDAStereoConfig
+from ..errors import InputError
 from ..ops import convex_upsample, resize, resize_flow, warp
 from ..typing import Features
 from .alignment import TripleFrameCorrelation, align_neighbours
@@ -131,7 +132,7 @@ class BiDAStereoNet(nn.Module):
         edge refinement; a network configured with one needs them.
         """
         if self.refinement is not None and images is None:
-            raise ValueError("this network has an edge refinement (config.stereo.refinement): refine() needs images=(left, right)")
+            raise InputError("this network has an edge refinement (config.stereo.refinement): refine() needs images=(left, right)")
         scales = self.build_scales(left_features, right_features, flow_forward, flow_backward, frames)
         full_size = (4 * left_features.shape[-2], 4 * left_features.shape[-1])
         predictions: list[Tensor] | None = [] if all_predictions else None
@@ -205,7 +206,7 @@ class BiDAStereoNet(nn.Module):
         """The output of a finest-scale state: convex upsampling, then the edge refinement if configured
         (``images`` as :meth:`refine` takes them). Of :meth:`refine`'s ``finest`` it is its ``x_flow``."""
         if self.refinement is not None and images is None:
-            raise ValueError("this network has an edge refinement (config.stereo.refinement): upsample() needs images=(left, right)")
+            raise InputError("this network has an edge refinement (config.stereo.refinement): upsample() needs images=(left, right)")
         mask = self.update_block.upsampling_mask(state.hidden)
         final = convex_upsample(state.flow, mask, self.config.stereo.upsample_rate)[:, :1]
         return final if self.refinement is None else -self.refinement(-final, *images)

@@ -8,17 +8,19 @@ import argparse
 from pathlib import Path
 
 from ...errors import InputError, OutputExistsError
+from ...geometry.calibration import calibration_paths
 
 
 # --------------------------------------------------------------------------------- rectify
 def calibration_files(files: list[str] | None) -> list[str]:
-    """``--calibration``'s one file or pair of files (none: ``[]``)."""
-    if files is not None and len(files) > 2:
-        raise InputError(
-            f"--calibration takes one file or a pair (intrinsics + extrinsics, left + right camera_info), got "
-            f"{len(files)}: {' '.join(files)}; put --calibration after the inputs"
-        )
-    return files or []
+    """``--calibration``'s one file or pair of files (none: ``[]``), by the library's rule."""
+    if not files:
+        return []
+    try:
+        calibration_paths(files)
+    except InputError as error:
+        raise InputError(str(error), cli_hint="--calibration takes at most two files: put it after the inputs") from None
+    return files
 
 
 def rectify(arguments: argparse.Namespace) -> int:
@@ -29,7 +31,7 @@ def rectify(arguments: argparse.Namespace) -> int:
 
     files = calibration_files(arguments.calibration)
     reader = open_stereo(
-        arguments.left, arguments.right, calibration=files[0] if len(files) == 1 else tuple(files), alpha=arguments.alpha
+        arguments.left, arguments.right, calibration=files, alpha=arguments.alpha
     )
     out = Path(arguments.out)
     if out.exists() and not out.is_dir():

@@ -124,7 +124,7 @@ def adapt(arguments: argparse.Namespace) -> int:
     } | ({"crop": tuple(arguments.crop)} if arguments.crop else {}))  # fmt: skip
     files = calibration_files(arguments.calibration)
     reader = open_stereo(
-        arguments.left, arguments.right, calibration=(files[0] if len(files) == 1 else tuple(files)) if files else None,
+        arguments.left, arguments.right, calibration=files or None,
         alpha=arguments.alpha,
     )  # fmt: skip
     if arguments.threads:
