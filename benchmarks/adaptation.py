@@ -52,7 +52,8 @@ def clip_sets(args: argparse.Namespace) -> list[tuple[str, object]]:
     height, width = args.size
     photo = RaycastOptions(height=height, width=width, frames=args.frames, photo_textures=UNSEEN_PHOTO_TEXTURES)
     layered = SceneOptions(height=height, width=width, frames=args.frames)
-    clips = [(f"ray-cast {UNSEEN_SEED + k}", generate_scene_clip(UNSEEN_SEED + k, photo)) for k in range(args.unseen_clips)]
+    seeds = [UNSEEN_SEED + args.first_unseen + k for k in range(args.unseen_clips)]
+    clips = [(f"ray-cast {seed}", generate_scene_clip(seed, photo)) for seed in seeds]
     clips += [(f"held-out {TEST_SEED + k}", generate_clip(TEST_SEED + k, layered)) for k in range(args.held_out_clips)]
     return clips
 
@@ -88,6 +89,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default="bidastereo-fast")
     parser.add_argument("--unseen-clips", type=int, default=2, help="ray-cast clips with photo textures")
+    parser.add_argument("--first-unseen", type=int, default=0, help="skip this many ray-cast clips (seeds) first")
     parser.add_argument("--held-out-clips", type=int, default=1, help="clips of the training generator's test seeds")
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(256, 320), help="HxW")

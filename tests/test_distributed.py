@@ -72,8 +72,9 @@ def test_options_are_checked_before_any_cluster_starts():
         predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", formats="npy,tiff")
     with pytest.raises(InputError, match="one viz.mp4 cannot be written"):
         predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", viz=["mp4"], segment_frames=10)
-    with pytest.raises(InputError, match="--viz png needs --viz-max"):
+    with pytest.raises(InputError, match="needs OutputOptions.viz_max") as error:
         predict_many([Job(Path("l"), Path("r"), Path("o"))], "bidastereo-compact", viz="png", segment_frames=10)
+    assert "--viz png needs --viz-max" in error.value.cli_hint
 
 
 # --------------------------------------------------------------------------------- manifests
@@ -283,3 +284,8 @@ def test_gpus_per_task_is_auto_on_the_command_line_and_the_summary_names_each_jo
         "o          5       0.0  cuda          2  done",
         "o          0       0.0  -             -  failed: bad",
     ]
+    hinted = JobResult(gpu_job(None), status="failed", error='pass existing="overwrite"', cli_hint="--overwrite")
+    assert summary_table([hinted]).splitlines()[1].endswith('failed: pass existing="overwrite"')
+    assert summary_table([hinted], cli_hints=True).splitlines()[1].endswith(
+        'failed: pass existing="overwrite" (on the command line: --overwrite)'
+    )

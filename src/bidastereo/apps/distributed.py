@@ -198,7 +198,8 @@ class JobResult:
     into; ``model_loads``: how many of them had to load the model (each worker loads it once);
     ``devices``: the devices its tasks ran on (``"cuda"`` is the worker's own GPU); ``threads``:
     the torch CPU threads they ran with (the same job on the same count gives the same floats
-    as ``bidastereo predict --threads N``)."""
+    as ``bidastereo predict --threads N``); ``cli_hint``: what to do on the command line, where
+    the error says it in the library's words."""
 
     job: PredictionJob
     status: Literal["done", "complete", "failed"] = "done"
@@ -209,14 +210,16 @@ class JobResult:
     error: str | None = None
     devices: tuple[str, ...] = ()
     threads: tuple[int, ...] = ()
+    cli_hint: str | None = None  # the error's hint for the command line (BiDAStereoError.cli_hint)
 
     @property
     def ok(self) -> bool:
         return self.status != "failed"
 
 
-def summary_table(results: Sequence[JobResult]) -> str:
-    """One line per job (its output folder, frames, seconds, devices, threads, status), then the totals."""
+def summary_table(results: Sequence[JobResult], *, cli_hints: bool = False) -> str:
+    """One line per job (its output folder, frames, seconds, devices, threads, status), then the
+    totals; ``cli_hints``: a failed job's status says what to do on the command line too."""
     names = [str(result.job.out) for result in results]
     devices = [",".join(result.devices) or "-" for result in results]
     threads = [",".join(map(str, result.threads)) or "-" for result in results]
@@ -226,6 +229,8 @@ def summary_table(results: Sequence[JobResult]) -> str:
     lines = [f"{'job':<{width}}  {'frames':>7}  {'seconds':>8}  {'device':<{device_width}}  {'threads':>{threads_width}}  status"]
     for name, device, count, result in zip(names, devices, threads, results):
         status = f"failed: {result.error}" if result.status == "failed" else result.status
+        if result.status == "failed" and cli_hints and result.cli_hint:
+            status += f" (on the command line: {result.cli_hint})"
         lines.append(
             f"{name:<{width}}  {result.frames:>7}  {result.seconds:>8.1f}  {device:<{device_width}}  "
             f"{count:>{threads_width}}  {status}"
@@ -348,12 +353,16 @@ def _device_on_worker(device: str | None, gpus: Sequence[object]) -> str | None:
         raise InputError(
             f"this Ray worker holds GPU {', '.join(map(str, gpus))}, but PyTorch sees no CUDA device (torch "
             f"{torch.__version__}, CUDA_VISIBLE_DEVICES={os.environ.get('CUDA_VISIBLE_DEVICES')!r}): install a CUDA "
-            "build of torch on the cluster's nodes, or run with --gpus-per-task 0"
+            "build of torch on the cluster's nodes, or set ClusterOptions.gpus_per_task=0",
+            cli_hint="--gpus-per-task 0",
         )
     if device is None:
         return "cuda" if gpus else "cpu" if torch.cuda.is_available() else None
     if _device_type(device) == "cuda" and not gpus:
-        raise InputError(f"the job asks for device {device!r}, but its Ray worker holds no GPU (--gpus-per-task 0)")
+        raise InputError(
+            f"the job asks for device {device!r}, but its Ray worker holds no GPU (ClusterOptions.gpus_per_task=0)",
+            cli_hint="--gpus-per-task 0",
+        )
     return device
 
 
@@ -496,11 +505,17 @@ def check_segment_options(job: PredictionJob, segment_frames: int | None) -> Non
         return
     visualisations = job.outputs.visualisations
     if "mp4" in visualisations:
-        raise InputError("--segment-frames writes segments of a video in parallel, so one viz.mp4 cannot be written; "
-                         "drop --viz mp4 or the segments")
+        raise InputError(
+            "segment_frames writes segments of a video in parallel, so one viz.mp4 cannot be written; "
+            'drop "mp4" from OutputOptions.visualisations or the segments',
+            cli_hint="drop --viz mp4 or --segment-frames",
+        )
     if "png" in visualisations and job.outputs.viz_max is None:
-        raise InputError("--segment-frames with --viz png needs --viz-max: without it the colour scale comes from "
-                         "the first window, which the other segments do not see")
+        raise InputError(
+            'segment_frames with "png" in OutputOptions.visualisations needs OutputOptions.viz_max: without it the '
+            "colour scale comes from the first window, which the other segments do not see",
+            cli_hint="--segment-frames with --viz png needs --viz-max",
+        )
 
 
 def run_jobs(
@@ -547,8 +562,12 @@ def _gpus_per_task(asked: float | None, jobs: Sequence[PredictionJob], resources
     if asked is None:
         asked = 1.0 if resources.get("GPU", 0) >= 1 and types & {None, "cuda"} else 0.0
     if asked == 0 and "cuda" in types:
-        where = "the cluster has none" if not resources.get("GPU") else "give them GPUs with --gpus-per-task"
-        raise InputError(f"a job asks for device 'cuda', but the workers would hold no GPU: {where}")
+        has_gpus = bool(resources.get("GPU"))
+        where = "give them GPUs with ClusterOptions.gpus_per_task" if has_gpus else "the cluster has none"
+        raise InputError(
+            f"a job asks for device 'cuda', but the workers would hold no GPU: {where}",
+            cli_hint="--gpus-per-task" if has_gpus else None,
+        )
     return asked
 
 
@@ -561,7 +580,8 @@ def _workers_that_fit(ray: Any, cpus: float, gpus: float) -> int:
     if count < 1:
         raise InputError(
             f"the cluster has {resources.get('CPU', 0):g} CPUs and {resources.get('GPU', 0):g} GPUs: no worker asking "
-            f"for {cpus:g} CPUs and {gpus:g} GPUs fits (--cpus-per-task, --gpus-per-task)"
+            f"for {cpus:g} CPUs and {gpus:g} GPUs fits (ClusterOptions.cpus_per_task, ClusterOptions.gpus_per_task)",
+            cli_hint="--cpus-per-task, --gpus-per-task",
         )
     return count
 
@@ -604,7 +624,9 @@ class _Dispatcher:
                     running[reference] = (worker, index, segment, is_plan)
                 if not running:  # every worker died for good
                     for index, _, _ in pending:
-                        self.fail(index, "no worker is left: they all died more often than --max-retries allows")
+                        self.fail(
+                            index, "no worker is left: they all died more often than ClusterOptions.max_retries allows"
+                        )
                     break
                 done, _ = ray.wait(list(running), num_returns=1, timeout=0.25)
                 report(ray.get(self.progress_counter.total.remote()), self.total_frames())
@@ -617,7 +639,8 @@ class _Dispatcher:
                         continue
                     except ray.exceptions.RayTaskError as error:
                         idle.append(worker)
-                        self.fail(index, _one_line(error.cause if error.cause is not None else error))
+                        cause = error.cause if error.cause is not None else error
+                        self.fail(index, _one_line(cause), cli_hint=getattr(cause, "cli_hint", None))
                         continue
                     idle.append(worker)
                     if is_plan:
@@ -646,11 +669,11 @@ class _Dispatcher:
             return None
         return sum(self.planned.values())
 
-    def fail(self, index: int, message: str) -> None:
+    def fail(self, index: int, message: str, cli_hint: str | None = None) -> None:
         self.planned.setdefault(index, 0)
         result = self.results[index]
         if result.status != "failed":  # the first error of a job is the one reported
-            result.status, result.error = "failed", message
+            result.status, result.error, result.cli_hint = "failed", message, cli_hint
         logger.warning("job %s failed: %s", result.job.out, message)
 
 

@@ -252,7 +252,8 @@ def _pairs_of(reader: StereoReader, run: Segment, size: FrameSize) -> Iterator[S
             if pair is None:
                 raise InputError(
                     f"the input ended after {index} frames, fewer than the frame count of its header; run this job "
-                    "from the start (--overwrite) and without segments (--segment-frames)"
+                    'from the start (existing="overwrite") and without segments (ClusterOptions.segment_frames=None)',
+                    cli_hint="--overwrite, without --segment-frames",
                 )
             if index == run.start and pair[0].shape[:2] != tuple(size):
                 raise ShapeError(
@@ -262,7 +263,8 @@ def _pairs_of(reader: StereoReader, run: Segment, size: FrameSize) -> Iterator[S
         if run.last and next(pairs, None) is not None:
             raise InputError(
                 f"the input has more frames than the {run.stop} of its header; run this job from the start "
-                "(--overwrite) and without segments (--segment-frames)"
+                '(existing="overwrite") and without segments (ClusterOptions.segment_frames=None)',
+                cli_hint="--overwrite, without --segment-frames",
             )
 
 

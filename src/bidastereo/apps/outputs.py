@@ -186,7 +186,7 @@ class PredictionWriter:
     def check(self, names: Sequence[str] | None) -> None:
         """Before any work: apply the policy for existing outputs (``names``: see above)."""
         if self.folder.exists() and not self.folder.is_dir():
-            raise InputError(f"--out '{self.folder}' is a file, not a folder")
+            raise InputError(f"out '{self.folder}' is a file, not a folder", cli_hint="--out")
         if self.existing == "overwrite":
             return
         present = self.existing_outputs(names)
@@ -195,7 +195,9 @@ class PredictionWriter:
         if self.existing == "refuse":
             raise OutputExistsError(
                 f"'{self.folder}' holds outputs of an earlier run ({len(present)} files, e.g. "
-                f"'{present[0]}'); pass --resume to finish that run or --overwrite to replace them"
+                f'\'{present[0]}\'); pass existing="resume" to finish that run or existing="overwrite" to '
+                "replace them",
+                cli_hint="--resume or --overwrite",
             )
         self._check_manifest(present)
 
@@ -204,7 +206,8 @@ class PredictionWriter:
         if not self.manifest_path.is_file():
             raise InputError(
                 f"cannot resume into '{self.folder}': it holds outputs (e.g. '{present[0]}') but "
-                f"no {MANIFEST_NAME}, so their settings are unknown; pass --overwrite instead"
+                f'no {MANIFEST_NAME}, so their settings are unknown; pass existing="overwrite" instead',
+                cli_hint="--overwrite",
             )
         try:
             recorded = json.loads(self.manifest_path.read_text(encoding="utf-8"))
@@ -221,7 +224,9 @@ class PredictionWriter:
         if differences:
             raise InputError(
                 f"cannot resume into '{self.folder}': the settings differ from the interrupted run's "
-                f"({'; '.join(differences)}); repeat its options, or pass --overwrite"
+                f"({'; '.join(differences)}); repeat its options, or pass "
+                'existing="overwrite"',
+                cli_hint="--overwrite",
             )
         logger.info("resuming into %s: %d files exist and are kept", self.folder, len(present))
 
@@ -244,7 +249,8 @@ class PredictionWriter:
         if "png16" in self.options.formats and disparity.size and float(disparity.max()) > PNG16_MAX_DISPARITY:
             raise InputError(
                 f"frame {name!r} has disparities up to {float(disparity.max()):.2f} px, more than a "
-                f"16-bit PNG holds ({PNG16_MAX_DISPARITY} px); use --format npy or pfm (float32)"
+                f'16-bit PNG holds ({PNG16_MAX_DISPARITY} px); use OutputOptions.formats "npy" or "pfm" (float32)',
+                cli_hint="--format npy or pfm",
             )
 
     def _release_held(self) -> None:

@@ -100,12 +100,16 @@ def check_outputs(options: OutputOptions, *, calibrated: bool = False) -> None:
 def _check_rectification_options(job: PredictionJob) -> None:
     """A calibration of one or two files, or auto_rectify (without depth), not both; alpha in range."""
     if job.calibration and job.auto_rectify:
-        raise InputError("pass a calibration or auto_rectify (--rectify auto), not both")
+        raise InputError(
+            "pass a calibration or auto_rectify, not both", cli_hint="--calibration or --rectify auto, not both"
+        )
     if job.auto_rectify and (job.outputs.depth or job.outputs.ply_frames):
         raise InputError(
-            "depth and point clouds need a calibration: a rectification estimated from the frames (--rectify auto) "
+            "depth and point clouds need a calibration: a rectification estimated from the frames (auto_rectify) "
             "knows neither the focal length nor the baseline, so its depth is relative only (up to an unknown "
-            "scale and a projective warp); pass --calibration FILE for depth in metres"
+            "scale and a projective warp); set PredictionJob.calibration to the rig's calibration file for depth "
+            "in metres",
+            cli_hint="--calibration FILE instead of --rectify auto",
         )
     if not (job.alpha == -1 or 0 <= job.alpha <= 1):
         raise InputError(f"alpha must be -1 (OpenCV's default scaling) or between 0 and 1, got {job.alpha!r}")
@@ -158,7 +162,8 @@ def checked_checkpoint(value: str) -> str:
             logger.info("checkpoint %r is downloaded into the cache unless it is there already", value)
         return value
     raise CheckpointError(
-        f"--checkpoint {value!r} is neither an existing file nor a registered name ({', '.join(list_pretrained())})"
+        f"checkpoint {value!r} is neither an existing file nor a registered name ({', '.join(list_pretrained())})",
+        cli_hint="--checkpoint",
     )
 
 
@@ -249,7 +254,9 @@ def check_point_cloud_frames(frames: Iterable[int], frame_count: int) -> None:
     outside = sorted(index for index in frames if index >= frame_count)
     if outside:
         raise InputError(
-            f"--ply asks for frame {outside[0]}, but the input has {frame_count} frames (0 to {frame_count - 1})"
+            f"OutputOptions.ply_frames asks for frame {outside[0]}, but the input has {frame_count} frames "
+            f"(0 to {frame_count - 1})",
+            cli_hint="--ply",
         )
 
 

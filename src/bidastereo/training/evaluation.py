@@ -82,9 +82,11 @@ def find_sequences(
     for key, prediction_folder in prediction_folders.items():
         truth_folder = truth_folders[key]
         found_prediction_format, prediction_files = disparity_files(
-            prediction_folder, prediction_format, "--pred-format"
+            prediction_folder, prediction_format, "prediction_format", "--pred-format"
         )
-        found_truth_format, truth_files = disparity_files(truth_folder, ground_truth_format, "--gt-format")
+        found_truth_format, truth_files = disparity_files(
+            truth_folder, ground_truth_format, "ground_truth_format", "--gt-format"
+        )
         truth_names = [path.stem for path in truth_files]
         check_names_match(
             [path.stem for path in prediction_files],
@@ -95,7 +97,7 @@ def find_sequences(
         mask_files = None
         if masks is not None:
             mask_folder = masks if key is None else masks / key
-            _, mask_files = disparity_files(mask_folder, "png16", "--mask")
+            _, mask_files = disparity_files(mask_folder, "png16", "masks", "--mask")
             check_names_match(
                 truth_names,
                 [path.stem for path in mask_files],
@@ -140,10 +142,11 @@ def holds_disparity_files(folder: Path) -> bool:
     return folder.is_dir() and any(path.suffix.lower() in DEFAULT_FORMATS for path in _visible_files(folder))
 
 
-def disparity_files(folder: Path, format_name: str | None, option: str) -> tuple[str, list[Path]]:
+def disparity_files(folder: Path, format_name: str | None, parameter: str, cli_option: str) -> tuple[str, list[Path]]:
     """The format (given, or told by the only suffix present) and the files of one folder.
 
-    ``option`` names the command-line option that sets the format, for error messages.
+    ``parameter`` names the argument that sets the format, and ``cli_option`` the command-line
+    option, for error messages (the option as their ``cli_hint``).
     """
     if format_name is not None and format_name not in FORMAT_SUFFIXES:
         raise InputError(f"unknown disparity format {format_name!r}; choose from {', '.join(FORMAT_SUFFIXES)}")
@@ -152,7 +155,7 @@ def disparity_files(folder: Path, format_name: str | None, option: str) -> tuple
         suffixes = sorted({path.suffix.lower() for path in files} & set(DEFAULT_FORMATS))
         if len(suffixes) != 1:
             found = "files of " + ", ".join(suffixes) if suffixes else "no disparity files"
-            raise InputError(f"cannot tell the format of '{folder}' ({found}); pass {option}")
+            raise InputError(f"cannot tell the format of '{folder}' ({found}); pass {parameter}", cli_hint=cli_option)
         format_name = DEFAULT_FORMATS[suffixes[0]]
     suffix = FORMAT_SUFFIXES[format_name]
     chosen = sorted(
@@ -160,7 +163,9 @@ def disparity_files(folder: Path, format_name: str | None, option: str) -> tuple
         key=lambda path: natural_sort_key(path.name),
     )
     if not chosen:
-        raise InputError(f"'{folder}' holds no {suffix} files ({option} {format_name})")
+        raise InputError(
+            f"'{folder}' holds no {suffix} files ({parameter}: {format_name})", cli_hint=f"{cli_option} {format_name}"
+        )
     return format_name, chosen
 
 
@@ -275,7 +280,7 @@ def find_frame_sequences(
     check_names_match(list(prediction_folders), list(inputs), f"predictions '{predictions}'", f"frames '{left}'")
     sequences = []
     for key, folder in prediction_folders.items():
-        found_format, files = disparity_files(folder, prediction_format, "--pred-format")
+        found_format, files = disparity_files(folder, prediction_format, "prediction_format", "--pred-format")
         reader = open_stereo(*inputs[key])
         label = f"the stereo input '{inputs[key][0]}'"
         if isinstance(reader, StereoFrameFolders):

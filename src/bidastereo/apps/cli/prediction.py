@@ -172,7 +172,7 @@ def predict_many(arguments: argparse.Namespace) -> int:
     )
     start = time.perf_counter()
     results = run_jobs(jobs, cluster, progress=progress_bar_wanted())
-    print(summary_table(results))
+    print(summary_table(results, cli_hints=True))
     print(f"in {time.perf_counter() - start:.1f} s")
     return 0 if all(result.ok for result in results) else 1
 
