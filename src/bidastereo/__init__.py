@@ -41,7 +41,7 @@ from .errors import (
 from .flow import DISFlow, FlowBackend, RAFTFlow, register_flow_backend, registered_flow_backends
 from .hub import PRETRAINED, list_pretrained
 from .model import DisparityResult, StereoVideoModel
-from .export import engine as _onnx_engine  # registers engine="onnxruntime" (docs/export.md)
+from .export import engine as _onnx_engine  # noqa: F401  (registers engine="onnxruntime": docs/export.md)
 
 #: The modules that moved into the layer folders (docs/README.md, "Layout") in 0.3, at their old
 #: paths: importable until 0.4, with a DeprecationWarning naming the new path.
