@@ -183,6 +183,7 @@ def test_a_warm_online_job_records_warm_iters_and_writes_what_predict_computes(
         ({"network": NetworkSettings(schedule="official", carry_state=True)}, "carry_state=True needs schedule='stream'"),
         pytest.param({"existing": "keep"}, "existing must be", marks=pytest.mark.outside_annotations),
         ({"threads": 0}, "threads must be an integer >= 1"),
+        ({"network": NetworkSettings(engine="tensorrt")}, "unknown engine 'tensorrt' (registered: pytorch, onnxruntime)"),
         ({"left": Path("no-such-folder")}, "does not exist"),
     ],
 )

@@ -24,6 +24,7 @@ from ..geometry.rectification_check import check_rectification
 from ..hub import PRETRAINED, list_pretrained, packaged_checkpoint
 from ..inference.plan import InferencePlan
 from ..inference.schedule import Schedule
+from ..inference.window_engine import registered_engines
 from ..io import RectifiedStereo, StereoFrameFolders, StereoReader, open_stereo
 from ..io.images import FrameSize
 from ..model import StereoVideoModel, resolve_device
@@ -137,6 +138,8 @@ def _checked_job_plan(job: PredictionJob) -> tuple[str, InferencePlan]:
     network = job.network
     if network.flow is not None and network.flow not in registered_flow_backends():
         raise InputError(f"unknown flow backend {network.flow!r} (registered: {', '.join(registered_flow_backends())})")
+    if network.engine not in registered_engines():
+        raise InputError(f"unknown engine {network.engine!r} (registered: {', '.join(registered_engines())})")
     if network.precision not in INFERENCE_PRECISIONS:
         raise InputError(f"precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {network.precision!r}")
     if job.frames is not None:
