@@ -15,7 +15,7 @@ def test_the_checked_in_reference_is_current():
 
 
 def test_raised_errors_are_found_in_the_code_and_in_the_package_code_it_calls():
-    assert raised_errors(ops.warp) == {"ValueError"}
+    assert raised_errors(ops.warp) == {"ShapeError"}
     assert raised_errors(make_schedule) == {"InputError"}  # its own, _integer's and the schedules' checks
     assert raised_errors(write_png16_disparity) >= {"InputError", "ShapeError", "OutputExistsError"}
     # predict -> _stream (a method) -> stereo_pairs -> checked_frame -> ShapeError

@@ -246,8 +246,8 @@ FAST_7_RECIPE = replace(
     FAST_6_RECIPE, steps=1200, learning_rate=1e-4, seed=970_000, init="weights/fast-6-step900.safetensors",
 )
 #: The fast model's eighth stretch (issue 33): more hours on the photographic data, ``fast-7``'s
-#: recipe from its committed weights (``weights/fast-7-step1200.safetensors``, the shipped
-#: ``bidastereo-fast``), fresh clips (seeds from 990,000), 2400 steps at the same 1e-4 peak.
+#: recipe from its committed weights (``weights/fast-7-step1200.safetensors``), fresh clips (seeds
+#: from 990,000), 2400 steps at the same 1e-4 peak: the shipped ``bidastereo-fast``.
 #: ``bidastereo train runs/fast-8 --recipe fast-8`` (docs/training.md).
 FAST_8_RECIPE = replace(FAST_7_RECIPE, steps=2400, seed=990_000, init="weights/fast-7-step1200.safetensors")
 #: The compact model's fine-tune of issue 33: the shipped ``bidastereo-compact`` (stream stretch 1,
