@@ -250,6 +250,11 @@ FAST_7_RECIPE = replace(
 #: from 990,000), 2400 steps at the same 1e-4 peak: the shipped ``bidastereo-fast``.
 #: ``bidastereo train runs/fast-8 --recipe fast-8`` (docs/training.md).
 FAST_8_RECIPE = replace(FAST_7_RECIPE, steps=2400, seed=990_000, init="weights/fast-7-step1200.safetensors")
+#: The fast model's ninth stretch (issue 33): stretch 8's recipe from its committed weights
+#: (``weights/fast-8-step2400.safetensors``, the shipped ``bidastereo-fast``), fresh clips (seeds
+#: from 993,000, below the validation seeds), 2400 steps at the same 1e-4 peak.
+#: ``bidastereo train runs/fast-9 --recipe fast-9`` (docs/training.md).
+FAST_9_RECIPE = replace(FAST_8_RECIPE, seed=993_000, init="weights/fast-8-step2400.safetensors")
 #: The compact model's fine-tune of issue 33: the shipped ``bidastereo-compact`` (stream stretch 1,
 #: ``weights/compact-general-stream-step250.safetensors``) with the edge refinement added (it starts
 #: as the identity) on its own crops and disparities with the photographic data, stream-trained with
@@ -271,5 +276,6 @@ RECIPES = {
     "fast-5": FAST_5_RECIPE, "fast-6": FAST_6_RECIPE, "fast-6-ablation-both": FAST_6_ABLATION_BOTH_RECIPE,
     "fast-6-ablation-textures": FAST_6_ABLATION_TEXTURES_RECIPE,
     "fast-6-ablation-refinement": FAST_6_ABLATION_REFINEMENT_RECIPE, "fast-7": FAST_7_RECIPE, "fast-8": FAST_8_RECIPE,
+    "fast-9": FAST_9_RECIPE,
     "compact-photo": COMPACT_PHOTO_RECIPE, "default": Recipe(),
 }
