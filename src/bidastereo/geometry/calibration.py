@@ -207,7 +207,8 @@ def calibration_paths(files: PathLike | Sequence[PathLike]) -> tuple[Path, ...]:
     if not 1 <= len(paths) <= 2:
         raise InputError(
             f"a calibration is one file or a pair of files (intrinsics + extrinsics, left + right camera_info), "
-            f"got {len(paths)}: {' '.join(str(path) for path in paths) or 'none'}"
+            f"got {len(paths)}: {' '.join(str(path) for path in paths) or 'none'}",
+            cli_hint="--calibration takes at most two files: put it after the inputs",
         )
     return tuple(Path(path) for path in paths)
 

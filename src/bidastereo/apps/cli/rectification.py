@@ -14,13 +14,9 @@ from ...geometry.calibration import calibration_paths
 # --------------------------------------------------------------------------------- rectify
 def calibration_files(files: list[str] | None) -> list[str]:
     """``--calibration``'s one file or pair of files (none: ``[]``), by the library's rule."""
-    if not files:
-        return []
-    try:
+    if files:
         calibration_paths(files)
-    except InputError as error:
-        raise InputError(str(error), cli_hint="--calibration takes at most two files: put it after the inputs") from None
-    return files
+    return files or []
 
 
 def rectify(arguments: argparse.Namespace) -> int:
