@@ -255,6 +255,14 @@ FAST_8_RECIPE = replace(FAST_7_RECIPE, steps=2400, seed=990_000, init="weights/f
 #: from 993,000, below the validation seeds), 2400 steps at the same 1e-4 peak.
 #: ``bidastereo train runs/fast-9 --recipe fast-9`` (docs/training.md).
 FAST_9_RECIPE = replace(FAST_8_RECIPE, seed=993_000, init="weights/fast-8-step2400.safetensors")
+#: The fast model's tenth stretch (issue 33), the refinement's edge lever: stretch 9's recipe from
+#: its committed weights (``weights/fast-9-step2400.safetensors``) with the loss of the pixels near
+#: depth edges weighted 1 + 4 instead of 1 + 1 (``edge_weight``), fresh clips (seeds from 996,000),
+#: 1100 steps at the same 1e-4 peak: more steps alone moved the sets with ground truth but not the
+#: blurred edges of the real frames. ``bidastereo train runs/fast-10 --recipe fast-10`` (docs/training.md).
+FAST_10_RECIPE = replace(
+    FAST_9_RECIPE, steps=1100, seed=996_000, edge_weight=4.0, init="weights/fast-9-step2400.safetensors",
+)
 #: The compact model's fine-tune of issue 33: the shipped ``bidastereo-compact`` (stream stretch 1,
 #: ``weights/compact-general-stream-step250.safetensors``) with the edge refinement added (it starts
 #: as the identity) on its own crops and disparities with the photographic data, stream-trained with
@@ -276,6 +284,6 @@ RECIPES = {
     "fast-5": FAST_5_RECIPE, "fast-6": FAST_6_RECIPE, "fast-6-ablation-both": FAST_6_ABLATION_BOTH_RECIPE,
     "fast-6-ablation-textures": FAST_6_ABLATION_TEXTURES_RECIPE,
     "fast-6-ablation-refinement": FAST_6_ABLATION_REFINEMENT_RECIPE, "fast-7": FAST_7_RECIPE, "fast-8": FAST_8_RECIPE,
-    "fast-9": FAST_9_RECIPE,
+    "fast-9": FAST_9_RECIPE, "fast-10": FAST_10_RECIPE,
     "compact-photo": COMPACT_PHOTO_RECIPE, "default": Recipe(),
 }
