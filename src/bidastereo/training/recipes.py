@@ -247,12 +247,12 @@ FAST_7_RECIPE = replace(
 )
 #: The fast model's eighth stretch (issue 33): more hours on the photographic data, ``fast-7``'s
 #: recipe from its committed weights (``weights/fast-7-step1200.safetensors``), fresh clips (seeds
-#: from 990,000), 2400 steps at the same 1e-4 peak: the shipped ``bidastereo-fast``.
+#: from 990,000), 2400 steps at the same 1e-4 peak.
 #: ``bidastereo train runs/fast-8 --recipe fast-8`` (docs/training.md).
 FAST_8_RECIPE = replace(FAST_7_RECIPE, steps=2400, seed=990_000, init="weights/fast-7-step1200.safetensors")
 #: The fast model's ninth stretch (issue 33): stretch 8's recipe from its committed weights
-#: (``weights/fast-8-step2400.safetensors``, the shipped ``bidastereo-fast``), fresh clips (seeds
-#: from 993,000, below the validation seeds), 2400 steps at the same 1e-4 peak.
+#: (``weights/fast-8-step2400.safetensors``), fresh clips (seeds from 993,000, below the validation
+#: seeds), 2400 steps at the same 1e-4 peak: the shipped ``bidastereo-fast``.
 #: ``bidastereo train runs/fast-9 --recipe fast-9`` (docs/training.md).
 FAST_9_RECIPE = replace(FAST_8_RECIPE, seed=993_000, init="weights/fast-8-step2400.safetensors")
 #: The fast model's tenth stretch (issue 33), the refinement's edge lever: stretch 9's recipe from
