@@ -252,14 +252,15 @@ FAST_7_RECIPE = replace(
 FAST_8_RECIPE = replace(FAST_7_RECIPE, steps=2400, seed=990_000, init="weights/fast-7-step1200.safetensors")
 #: The fast model's ninth stretch (issue 33): stretch 8's recipe from its committed weights
 #: (``weights/fast-8-step2400.safetensors``), fresh clips (seeds from 993,000, below the validation
-#: seeds), 2400 steps at the same 1e-4 peak: the shipped ``bidastereo-fast``.
+#: seeds), 2400 steps at the same 1e-4 peak.
 #: ``bidastereo train runs/fast-9 --recipe fast-9`` (docs/training.md).
 FAST_9_RECIPE = replace(FAST_8_RECIPE, seed=993_000, init="weights/fast-8-step2400.safetensors")
 #: The fast model's tenth stretch (issue 33), the refinement's edge lever: stretch 9's recipe from
 #: its committed weights (``weights/fast-9-step2400.safetensors``) with the loss of the pixels near
 #: depth edges weighted 1 + 4 instead of 1 + 1 (``edge_weight``), fresh clips (seeds from 996,000),
 #: 1100 steps at the same 1e-4 peak: more steps alone moved the sets with ground truth but not the
-#: blurred edges of the real frames. ``bidastereo train runs/fast-10 --recipe fast-10`` (docs/training.md).
+#: blurred edges of the real frames. The shipped ``bidastereo-fast``.
+#: ``bidastereo train runs/fast-10 --recipe fast-10`` (docs/training.md).
 FAST_10_RECIPE = replace(
     FAST_9_RECIPE, steps=1100, seed=996_000, edge_weight=4.0, init="weights/fast-9-step2400.safetensors",
 )
