@@ -40,8 +40,9 @@ class Packaged:
 #: step 250, 7.473 and 2.584, measured on an Intel Xeon Skylake; compact-general step 500, 6.982
 #: and 2.611; 0.2.0's file 6.345 and 2.965); bidastereo-fast (fast-10, step 1100, with the edge
 #: refinement) on an AMD EPYC with avx512_bf16 on 2026-12-25 (the files before it: fast-9, step
-#: 2400, 11.293 and 3.730; fast-8, step 2400, 10.714 and 3.548; fast-7, step 1200, 11.815 and 3.720; fast-6, step 900, 10.902 and 4.136; fast-5, step 1800, 11.266 and 4.405;
-#: fast-4, step 1800, 10.761 and 4.371).
+#: 2400, 11.293 and 3.730; fast-8, step 2400, 10.714 and 3.548; fast-7, step 1200, 11.815 and 3.720;
+#: fast-6, step 900, 10.902 and 4.136; fast-5, step 1800, 11.266 and 4.405; fast-4, step 1800, 10.761
+#: and 4.371).
 PACKAGED = {
     "bidastereo-compact": Packaged(
         "bidastereo-compact", BiDAStereoConfig.compact().with_refinement(), "compact+refinement",

@@ -255,7 +255,7 @@ FAST_8_RECIPE = replace(FAST_7_RECIPE, steps=2400, seed=990_000, init="weights/f
 #: seeds), 2400 steps at the same 1e-4 peak.
 #: ``bidastereo train runs/fast-9 --recipe fast-9`` (docs/training.md).
 FAST_9_RECIPE = replace(FAST_8_RECIPE, seed=993_000, init="weights/fast-8-step2400.safetensors")
-#: The fast model's tenth stretch (issue 33), the refinement's edge lever: stretch 9's recipe from
+#: The fast model's tenth stretch (issue 33), the loss's edge lever: stretch 9's recipe from
 #: its committed weights (``weights/fast-9-step2400.safetensors``) with the loss of the pixels near
 #: depth edges weighted 1 + 4 instead of 1 + 1 (``edge_weight``), fresh clips (seeds from 996,000),
 #: 1100 steps at the same 1e-4 peak: more steps alone moved the sets with ground truth but not the

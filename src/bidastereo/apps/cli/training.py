@@ -220,7 +220,8 @@ def add_train_arguments(run: argparse.ArgumentParser) -> None:
                      "(fine-tuning those weights on data built to generalize), compact-general-stream[-2|-3] (the shipped "
                      "compact model's stream-training stretches), compact-stream (stream training from a finished compact "
                      "run; not part of a shipped model), fast and fast-2 to fast-10 (the fast model's stretches; "
-                     "fast-6 adds the edge refinement and photo textures, fast-7 to fast-9 continue it, fast-10 weighs depth edges 1 + 4), fast-6-ablation-both|textures|refinement "
+                     "fast-6 adds the edge refinement and photo textures, fast-7 to fast-9 continue it, fast-10 weighs "
+                     "depth edges 1 + 4), fast-6-ablation-both|textures|refinement "
                      "(its ablation, docs/training.md) or default (Recipe())")
     run.add_argument("--config", help="compact, fast, official (each optionally +refinement: with the edge refinement), "
                      "or a JSON file of BiDAStereoConfig.to_dict()")
